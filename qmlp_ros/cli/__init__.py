@@ -1,0 +1,1 @@
+"""The `qmlp` command line: one module per subcommand group, each with `register(subparsers)`."""

@@ -1,0 +1,73 @@
+"""`qmlp train`: TD3 or SAC with any actor of the family, the paper's protocol by default."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+from .dataclass_args import add_dataclass_args, dataclass_from_args
+from .errors import CLIError
+
+
+def register(sub) -> None:
+    from training.config import TrainConfig
+
+    p = sub.add_parser("train", help="train an actor with TD3 or SAC", description=__doc__,
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", help="run directory (default runs/<env>-<algo>-<actor>-s<seed>)")
+    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint "
+                   "(its config.json is used; --steps may raise the budget)")
+    p.add_argument("--preset", choices=("paper",), help="fill --hidden/--kappa/--init from the paper's Table V")
+    add_dataclass_args(p, TrainConfig)
+    p.set_defaults(func=run)
+
+
+def resolve_config(args: argparse.Namespace):
+    from policies.presets import paper_preset
+    from training.config import TrainConfig
+
+    base = {}
+    if args.preset:
+        env = args.env or TrainConfig.env
+        algo = args.algo or TrainConfig.algo
+        actor = args.actor or TrainConfig.actor
+        try:
+            hidden, kappa, init = paper_preset(env, algo, actor)
+        except ValueError as e:
+            raise CLIError(str(e)) from None
+        base = {"hidden": hidden, "kappa": kappa, "init": init}
+    try:
+        return dataclass_from_args(TrainConfig, args, **base).resolved().check()
+    except (TypeError, ValueError) as e:
+        raise CLIError(str(e)) from None
+
+
+def run(args: argparse.Namespace) -> int:
+    from training.config import TrainConfig
+    from training.loop import train
+
+    if args.resume:
+        run_dir = Path(args.resume)
+        cfg_file = run_dir / "config.json"
+        if not cfg_file.is_file():
+            raise CLIError(f"{run_dir} is not a run directory (no config.json); start one with qmlp train --out DIR")
+        cfg = TrainConfig(**json.loads(cfg_file.read_text()))
+        if args.steps:
+            cfg = dataclasses.replace(cfg, steps=args.steps)
+    else:
+        cfg = resolve_config(args)
+        run_dir = Path(args.out or f"runs/{cfg.env}-{cfg.algo}-{cfg.actor}-s{cfg.seed}")
+        if (run_dir / "checkpoint" / "latest.json").exists():
+            raise CLIError(f"{run_dir} already holds a run; continue it with --resume {run_dir}, "
+                           "or choose another --out")
+    from sim_bridge.envs import EnvError
+
+    try:
+        result = train(cfg, run_dir)
+    except EnvError as e:
+        raise CLIError(str(e)) from None
+    print(f"done: {result['steps']:,} steps, best eval return {result['best_return']:.1f}; "
+          f"actors in {run_dir}/best.safetensors and last.safetensors")
+    return 0

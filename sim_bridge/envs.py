@@ -1,0 +1,82 @@
+"""Making Gymnasium envs, with errors that say what to do."""
+
+from __future__ import annotations
+
+import difflib
+import functools
+import warnings
+from dataclasses import dataclass
+
+PAPER_ENVS = ("Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Humanoid-v5", "Walker2d-v5", "BipedalWalker-v3")
+
+
+class EnvError(ValueError):
+    """An env id that cannot be used here; the message says why and what to try."""
+
+
+@dataclass(frozen=True)
+class EnvInfo:
+    env_id: str
+    obs_dim: int
+    act_dim: int
+    action_low: list[float]
+    action_high: list[float]
+    dt: float | None
+    """seconds of simulated time per env step (MuJoCo: frame_skip * timestep), if known"""
+    max_episode_steps: int | None
+
+
+def make_env(env_id: str, **kwargs):
+    """gymnasium.make(env_id) for an env with a 1-D Box observation and a bounded Box action."""
+    import gymnasium as gym
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # mujoco's settotalmass deprecation and similar noise
+        try:
+            env = gym.make(env_id, **kwargs)
+        except gym.error.Error as e:
+            ids = list(gym.registry)
+            close = difflib.get_close_matches(env_id, ids, n=3)
+            hint = f"; did you mean {', '.join(close)}?" if close else f"; the paper's envs are {', '.join(PAPER_ENVS)}"
+            raise EnvError(f"cannot make env {env_id!r}: {e}{hint}") from None
+    a, o = env.action_space, env.observation_space
+    if not isinstance(a, gym.spaces.Box) or len(a.shape) != 1:
+        env.close()
+        raise EnvError(f"env {env_id!r} has action space {a}; qmlp needs a continuous (1-D Box) action space")
+    if not isinstance(o, gym.spaces.Box) or len(o.shape) != 1:
+        env.close()
+        raise EnvError(f"env {env_id!r} has observation space {o}; qmlp needs a flat (1-D Box) observation")
+    import numpy as np
+
+    if not (np.all(np.isfinite(a.low)) and np.all(np.isfinite(a.high))):
+        env.close()
+        raise EnvError(f"env {env_id!r} has unbounded actions; qmlp's actors scale tanh to finite bounds")
+    return env
+
+
+def info_of(env, env_id: str) -> EnvInfo:
+    u = env.unwrapped
+    dt = getattr(u, "dt", None)
+    if dt is None and hasattr(u, "metadata"):
+        fps = u.metadata.get("render_fps")
+        dt = 1.0 / fps if fps else None
+    spec = getattr(env, "spec", None)
+    return EnvInfo(
+        env_id,
+        int(env.observation_space.shape[0]),
+        int(env.action_space.shape[0]),
+        [float(x) for x in env.action_space.low],
+        [float(x) for x in env.action_space.high],
+        float(dt) if dt else None,
+        getattr(spec, "max_episode_steps", None),
+    )
+
+
+@functools.lru_cache(maxsize=32)
+def env_info(env_id: str) -> EnvInfo:
+    """Dims, bounds and dt of an env (made once and closed)."""
+    env = make_env(env_id)
+    try:
+        return info_of(env, env_id)
+    finally:
+        env.close()

@@ -1,0 +1,96 @@
+"""The training configuration: one typed, frozen dataclass; its field docstrings are `qmlp train --help`.
+
+Defaults are the paper's hyperparameters (paper appendix; the authors' TD3/SAC scripts).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    env: str = "HalfCheetah-v5"
+    """Gymnasium env id with continuous actions (the paper's: Ant-v5, HalfCheetah-v5, Hopper-v5, Humanoid-v5, Walker2d-v5, BipedalWalker-v3)"""
+    algo: str = "td3"
+    """td3 or sac"""
+    actor: str = "qmlp"
+    """actor kind: mlp, qmlp, lmlp, lqmlp"""
+    hidden: int = 256
+    """n_h, units per hidden layer of the actor's MLP"""
+    kappa: float | None = None
+    """n_f = int(kappa^2/2 N(N+1)) for qmlp/lqmlp (default 1.0)"""
+    n_f: int | None = None
+    """quadratic features given directly (instead of kappa)"""
+    init: str = "auto"
+    """actor init: auto (paper: TD3 torch defaults, SAC Xavier), torch, xavier, zeros (paper's Humanoid; freezes the quadratic branch), zero-output"""
+    steps: int = 1_000_000
+    """environment steps to train for"""
+    seed: int = 0
+    """seed of everything: networks, replay sampling, exploration, the training env"""
+    start_steps: int = 10_000
+    """env steps of uniform-random actions before the actor acts"""
+    learning_starts: int | None = None
+    """env steps before updates begin (default: TD3 start_steps, as Fujimoto's TD3; SAC batch_size, as the authors' SAC)"""
+    batch_size: int = 100
+    """transitions per update"""
+    buffer_size: int = 1_000_000
+    """replay buffer capacity (transitions)"""
+    gamma: float = 0.99
+    """discount"""
+    tau: float = 0.005
+    """target network Polyak rate"""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor"""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critics"""
+    critic_hidden: int = 256
+    """units per hidden layer of the two critics (two layers, ReLU)"""
+    updates_per_step: int = 1
+    """gradient updates per environment step"""
+    expl_noise: float = 0.1
+    """TD3 exploration noise std, times the action scale"""
+    policy_delay: int = 2
+    """TD3 actor and target update every this many critic updates"""
+    target_noise: float = 0.2
+    """TD3 target policy smoothing noise std, times the action scale"""
+    noise_clip: float = 0.5
+    """TD3 target policy noise clip, times the action scale"""
+    alpha_lr: float = 3e-4
+    """SAC learning rate of log(alpha)"""
+    init_alpha: float = 1.0
+    """SAC initial entropy temperature (log_alpha starts at log of this; the paper: 0)"""
+    target_entropy: float | None = None
+    """SAC target entropy (default -action_dim)"""
+    eval_every: int = 5_000
+    """evaluate every this many env steps (and at step 0)"""
+    eval_episodes: int = 10
+    """deterministic episodes per evaluation"""
+    checkpoint_every: int = 25_000
+    """write a resumable training state at the first episode end after every this many steps"""
+    threads: int = 1
+    """torch intra-op threads (1 is fastest for these sizes on 2 cores)"""
+
+    def resolved(self) -> TrainConfig:
+        """The config with algorithm-dependent defaults filled in."""
+        ls = self.learning_starts
+        if ls is None:
+            ls = self.start_steps if self.algo == "td3" else self.batch_size
+        return replace(self, learning_starts=ls)
+
+    def check(self) -> TrainConfig:
+        """Raise ValueError naming the first bad value; returns self."""
+        if self.algo not in ("td3", "sac"):
+            raise ValueError(f"--algo must be td3 or sac, got {self.algo!r}")
+        for name in ("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes", "checkpoint_every",
+                     "updates_per_step", "policy_delay", "threads", "hidden", "critic_hidden"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        for name in ("start_steps",):
+            if getattr(self, name) < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.tau <= 1:
+            raise ValueError(f"--tau must be in (0, 1], got {self.tau}")
+        if not 0 <= self.gamma <= 1:
+            raise ValueError(f"--gamma must be in [0, 1], got {self.gamma}")
+        return self

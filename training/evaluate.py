@@ -1,0 +1,75 @@
+"""Evaluation: deterministic episodes of a policy through the sim_bridge core.
+
+The same function serves training's periodic evaluations, `qmlp eval`, `qmlp robustness`
+and parity checks against the ROS loop: episode i of a run seeded `seed` is reset with
+`episode_seed(seed, i)`, noise included, so results are reproducible per episode.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from sim_bridge.core import SimCore, episode_seed
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    episode: int
+    seed: int
+    ret: float
+    length: int
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    episodes: list[EpisodeResult]
+
+    @property
+    def returns(self) -> np.ndarray:
+        return np.array([e.ret for e in self.episodes])
+
+    @property
+    def mean(self) -> float:
+        return float(self.returns.mean())
+
+    @property
+    def std(self) -> float:
+        return float(self.returns.std())
+
+    @property
+    def mean_length(self) -> float:
+        return float(np.mean([e.length for e in self.episodes]))
+
+    def to_dict(self) -> dict:
+        return {"mean_return": self.mean, "std_return": self.std, "mean_length": self.mean_length,
+                "episodes": [asdict(e) for e in self.episodes]}
+
+
+def run_episodes(act: Callable[[np.ndarray], np.ndarray], core: SimCore, episodes: int, seed: int) -> EvalResult:
+    """Run `episodes` episodes of `act` (obs -> action) on `core`, episode i seeded seed + i."""
+    out = []
+    for i in range(episodes):
+        s = episode_seed(seed, i)
+        obs = core.reset(seed=s)
+        while True:
+            r = core.step(act(obs))
+            obs = r.obs
+            if r.terminated or r.truncated:
+                break
+        out.append(EpisodeResult(i, s, core.episode_return, core.episode_length))
+    return EvalResult(out)
+
+
+def evaluate(act, env_id: str, episodes: int = 10, seed: int = 0, action_noise: float = 0.0,
+             obs_noise: float = 0.0, core: SimCore | None = None) -> EvalResult:
+    """Deterministic evaluation of `act` on `env_id` (a fresh core unless one is passed)."""
+    own = core is None
+    core = core or SimCore(env_id, action_noise=action_noise, obs_noise=obs_noise, seed=seed)
+    try:
+        return run_episodes(act, core, episodes, seed)
+    finally:
+        if own:
+            core.close()
