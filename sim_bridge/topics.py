@@ -1,0 +1,108 @@
+"""The loop's ROS 2 interface: topic names, stock message types, QoS, and the stamp convention.
+
+This one table is shared by the bridge, the policy node, the recorder and bag analysis
+(and the README's topic table is written from it). Only stock common_interfaces types are
+used, so any ROS 2 Jazzy tool can echo and record them.
+
+Stamp convention (how a recording tells which observation each action answers, and when):
+- every observation gets a new sim-time stamp `t_k` (the sim clock ticks once per env step
+  and once per reset, so stamps are unique and increasing for the bridge's whole life);
+  the stamp is the observation's id;
+- an action's header.stamp is the stamp of the observation it answers (pair by equality);
+- `/qmlp/step`, one per env step, says what was applied and when: its stamp is the sim time
+  after the step (= the stamp of the next observation), its `effort` the action MuJoCo
+  received, and its named values (STEP_FIELDS) the reward, termination, truncation, the
+  episode and step index, the stamp of the observation whose action was applied, and flags.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+# --- names -------------------------------------------------------------------------------
+CLOCK = "/clock"
+JOINT_STATES = "/joint_states"
+OBSERVATION = "/qmlp/observation"
+ACTION = "/qmlp/action"
+STEP = "/qmlp/step"
+EPISODE = "/qmlp/episode"
+PERTURBATIONS = "/qmlp/perturbations"
+BRIDGE_STATUS = "/qmlp/bridge_status"
+ACTIVE_POLICY = "/qmlp/active_policy"
+
+# Services of the bridge (stock std_srvs types).
+SRV_RESET = "/qmlp/reset"  # std_srvs/Trigger: new episode, seeded from the `seed` parameter sequence
+SRV_PAUSE = "/qmlp/pause"  # std_srvs/SetBool: data=true pauses, false resumes
+SRV_STEP = "/qmlp/step_once"  # std_srvs/Trigger: while paused, advance `pause_step_count` steps
+
+STEP_FIELDS = ("reward", "terminated", "truncated", "episode", "step", "action_stamp", "flags")
+"""`/qmlp/step` JointState.name, in order; JointState.position holds the values.
+action_stamp: stamp (float seconds) of the observation whose action was applied, NaN if
+the watchdog's safe action was applied instead."""
+
+# Bit flags in STEP_FIELDS["flags"].
+FLAG_LATE = 1  # realtime: the applied action answered an older observation than the latest
+FLAG_WATCHDOG = 2  # no valid action in time: the safe action was applied
+FLAG_CLIPPED = 4  # the action was outside the bounds and was clipped
+FLAG_DROPPED = 8  # a message of this step was dropped by the drop perturbation
+
+
+@dataclass(frozen=True)
+class TopicSpec:
+    name: str
+    type: str
+    """pkg/msg/Type"""
+    qos: str
+    """a key of QOS below"""
+    rate: str
+    units: str
+    publisher: str
+
+
+QOS_DOC = {
+    "loop": "reliable, volatile, keep last 100: the control loop; nothing dropped by DDS at lockstep rates",
+    "clock": "reliable, volatile, keep last 10 (rclpy's time source subscribes best-effort; both match)",
+    "latched": "reliable, transient local, keep last 1: late joiners (the recorder) get the current value",
+    "events": "reliable, transient local, keep last 100: episode boundaries, none lost to a late recorder",
+}
+
+TOPICS = (
+    TopicSpec(CLOCK, "rosgraph_msgs/msg/Clock", "clock", "every env step and reset", "sim time", "bridge"),
+    TopicSpec(JOINT_STATES, "sensor_msgs/msg/JointState", "loop", "every env step",
+              "rad or m, rad/s or m/s, N or N m (MuJoCo joints)", "bridge"),
+    TopicSpec(OBSERVATION, "sensor_msgs/msg/JointState", "loop", "every env step",
+              "position = the env's observation vector, its units", "bridge"),
+    TopicSpec(ACTION, "sensor_msgs/msg/JointState", "loop", "one per observation",
+              "effort = the action vector, the env's action units", "policy node"),
+    TopicSpec(STEP, "sensor_msgs/msg/JointState", "loop", "every env step",
+              "position = STEP_FIELDS values; effort = applied action", "bridge"),
+    TopicSpec(EPISODE, "std_msgs/msg/String", "events", "per episode start and end", "JSON", "bridge"),
+    TopicSpec(PERTURBATIONS, "std_msgs/msg/String", "latched", "at start and on every change", "JSON", "bridge"),
+    TopicSpec(BRIDGE_STATUS, "std_msgs/msg/String", "latched", "1 Hz and at exit", "JSON counters", "bridge"),
+    TopicSpec(ACTIVE_POLICY, "std_msgs/msg/String", "latched", "at start and on every swap", "JSON", "policy node"),
+)
+
+
+def qos(kind: str):
+    """The rclpy QoSProfile for a QOS key."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    depth = {"loop": 100, "clock": 10, "latched": 1, "events": 100}[kind]
+    durability = DurabilityPolicy.TRANSIENT_LOCAL if kind in ("latched", "events") else DurabilityPolicy.VOLATILE
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=durability)
+
+
+def topic(name: str) -> TopicSpec:
+    for t in TOPICS:
+        if t.name == name:
+            return t
+    raise KeyError(name)
+
+
+def stamp_to_ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_seconds(ns: int) -> float:
+    return ns / 1e9

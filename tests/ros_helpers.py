@@ -1,0 +1,96 @@
+"""Helpers for tests that start ROS 2 processes: unique domain ids and processes stopped by PID.
+
+Domain ids are leased machine-wide through lock files, so test runs that happen at the
+same time (two developers, CI, parallel workers) never share a DDS domain.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from sim_bridge.ros_env import child_env
+
+LOCK_DIR = Path(os.environ.get("QMLP_DOMAIN_LOCKS", "/tmp/qmlp-ros-domain-locks"))
+DOMAIN_RANGE = range(20, 160)
+
+
+@contextlib.contextmanager
+def leased_domain():
+    """Yield a ROS_DOMAIN_ID no other live process of ours holds; released on exit."""
+    LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    start = (os.getpid() * 7) % len(DOMAIN_RANGE)
+    for i in range(len(DOMAIN_RANGE)):
+        d = DOMAIN_RANGE[(start + i) % len(DOMAIN_RANGE)]
+        f = open(LOCK_DIR / f"{d}.lock", "w")  # noqa: SIM115 - held for the lease's lifetime
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.close()
+            continue
+        try:
+            yield d
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+            f.close()
+        return
+    raise RuntimeError("no free ROS_DOMAIN_ID in the test range")
+
+
+class Proc:
+    """A child process started by a test; `stop()` stops it by PID (SIGINT, then SIGKILL)."""
+
+    def __init__(self, args: list[str], domain_id: int, log: Path, **env: str) -> None:
+        self.args, self.log_path = args, log
+        self._log = open(log, "wb")  # noqa: SIM115 - closed in stop()
+        self.p = subprocess.Popen(args, env=child_env(domain_id, PYTHONUNBUFFERED="1", **env),
+                                  stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.pid = self.p.pid
+
+    def alive(self) -> bool:
+        return self.p.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.alive():
+            os.kill(self.pid, sig)
+
+    def wait(self, timeout: float) -> int:
+        return self.p.wait(timeout=timeout)
+
+    def stop(self, timeout: float = 10.0) -> int | None:
+        try:
+            if self.alive():
+                os.kill(self.pid, signal.SIGINT)
+                try:
+                    self.p.wait(timeout=timeout)
+                except subprocess.TimeoutExpired:
+                    os.kill(self.pid, signal.SIGKILL)
+                    self.p.wait(timeout=5)
+        finally:
+            self._log.close()
+        return self.p.returncode
+
+    def output(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+
+def qmlp_cmd(*args: str) -> list[str]:
+    """argv running the qmlp command with this interpreter."""
+    return [sys.executable, "-m", "qmlp_ros", *args]
+
+
+def wait_for(pred, timeout: float, interval: float = 0.05, what: str = "condition"):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(interval)
+    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
