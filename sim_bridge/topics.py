@@ -29,6 +29,7 @@ EPISODE = "/qmlp/episode"
 PERTURBATIONS = "/qmlp/perturbations"
 BRIDGE_STATUS = "/qmlp/bridge_status"
 ACTIVE_POLICY = "/qmlp/active_policy"
+POLICY_STATUS = "/qmlp/policy_status"
 
 # Services of the bridge (stock std_srvs types).
 SRV_RESET = "/qmlp/reset"  # std_srvs/Trigger: new episode, seeded from the `seed` parameter sequence
@@ -80,6 +81,7 @@ TOPICS = (
     TopicSpec(PERTURBATIONS, "std_msgs/msg/String", "latched", "at start and on every change", "JSON", "bridge"),
     TopicSpec(BRIDGE_STATUS, "std_msgs/msg/String", "latched", "1 Hz and at exit", "JSON counters", "bridge"),
     TopicSpec(ACTIVE_POLICY, "std_msgs/msg/String", "latched", "at start and on every swap", "JSON", "policy node"),
+    TopicSpec(POLICY_STATUS, "std_msgs/msg/String", "latched", "1 Hz and at exit", "JSON counters", "policy node"),
 )
 
 

@@ -1,0 +1,61 @@
+"""`qmlp policy-node` and `qmlp swap`: the policy on ROS 2, and swapping it at runtime.
+
+Both accept standard ROS arguments after `--ros-args` (e.g. `-r __node:=my_policy`,
+`-p policy_dir:=/srv/policies`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+
+def register(sub) -> None:
+    p = sub.add_parser("policy-node", help="run the policy node (answers observations with actions)",
+                       description=__doc__)
+    p.add_argument("--policy", help="policy file (default: the shipped policy for --env, or HalfCheetah-v5's)")
+    p.add_argument("--policy-dir", help="only allow policy files inside this directory")
+    p.add_argument("--env", help="env id whose dims policies must fit")
+    p.add_argument("ros_args", nargs=argparse.REMAINDER, help="--ros-args ... (standard ROS 2 arguments)")
+    p.set_defaults(func=run_policy_node)
+
+    s = sub.add_parser("swap", help="swap the policy of a running policy node", description=__doc__)
+    s.add_argument("policy", help="the new policy file")
+    s.add_argument("--node", default="policy_node", help="the policy node's name (default policy_node)")
+    s.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the node")
+    s.add_argument("ros_args", nargs=argparse.REMAINDER, help="--ros-args ...")
+    s.set_defaults(func=run_swap)
+
+
+def ros_argv(extra: list[str], params: dict[str, str]) -> list[str]:
+    """argv for rclpy.init: the user's --ros-args plus our flags as `-p name:=value`."""
+    argv = ["qmlp"] + list(extra)
+    given = {k: v for k, v in params.items() if v is not None}
+    if given:
+        argv += ["--ros-args"] + [x for k, v in given.items() for x in ("-p", f"{k}:={v}")]
+    return argv
+
+
+def run_policy_node(args: argparse.Namespace) -> int:
+    from policies.shipped import DEFAULT_ENV, default_policy
+
+    from .errors import CLIError
+
+    policy = args.policy
+    if policy is None and not any("policy:=" in a for a in args.ros_args):
+        try:
+            policy = str(default_policy(args.env or DEFAULT_ENV))
+        except FileNotFoundError as e:
+            raise CLIError(str(e)) from None
+    params = {"policy": os.path.abspath(policy) if policy else None, "policy_dir": args.policy_dir, "env": args.env}
+    from qmlp_ros.policy_node import main
+
+    return main(ros_argv(args.ros_args, params))
+
+
+def run_swap(args: argparse.Namespace) -> int:
+    from qmlp_ros.swap_client import swap
+
+    ok, reason = swap(os.path.abspath(args.policy), args.node, args.timeout, ros_argv(args.ros_args, {}))
+    print(("accepted: " if ok else "rejected: ") + reason)
+    return 0 if ok else 1

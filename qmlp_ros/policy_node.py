@@ -1,0 +1,202 @@
+"""The policy node: answers each observation with an action, and swaps policies at runtime.
+
+Topics
+| topic | type | QoS | direction | rate |
+|---|---|---|---|---|
+| /qmlp/observation | sensor_msgs/JointState | loop (reliable, keep last 100) | in | every env step |
+| /qmlp/action | sensor_msgs/JointState | loop | out | one per valid observation |
+| /qmlp/active_policy | std_msgs/String (JSON) | latched (transient local) | out | at start and every swap |
+| /qmlp/policy_status | std_msgs/String (JSON) | latched | out | 1 Hz and at exit |
+
+An action's header.stamp is the stamp of the observation it answers; its `effort` is the
+action (the env's units), `name` is empty. See sim_bridge/topics.py for the convention.
+
+Parameters
+| name | type | default | meaning |
+|---|---|---|---|
+| policy | string | (required) | path of the policy file; set it at runtime to swap |
+| policy_dir | string, read-only | "" | if set, only files inside it (links resolved) may be loaded |
+| env | string, read-only | "" | env id to check dims against (default: the first policy's dims) |
+| log_throttle_s | double | 1.0 | at most one log line per this many seconds per kind of bad input |
+
+Swapping: setting `policy` (from `qmlp swap`, or `ros2 param set` on a full ROS install)
+validates the file in the parameter service's thread, off the control path: resolve
+links, policy_dir, format, checksum, architecture, dims against the running ones. A
+rejected file gives a failed SetParametersResult whose reason names the problem, and the
+old policy stays. An accepted one is staged and takes over at the next observation; the
+old policy answers every observation until then, so no control step is missed.
+
+Bad input: an observation of the wrong length or holding NaN/Inf gets no action; it is
+counted (policy_status) and logged at most once per log_throttle_s.
+"""
+
+from __future__ import annotations
+
+import array
+import json
+import threading
+import time
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+
+from sim_bridge import topics
+from sim_bridge.ros_env import ensure_local_discovery
+
+from .policy_swap import Candidate, SwapRejected, validate
+
+LATENCY_WINDOW = 4096
+
+
+class PolicyNode(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__("policy_node", **kwargs)
+        # --- parameters ---------------------------------------------------------------
+        self.declare_parameter("policy", "", ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING, description="policy file; set at runtime to swap"))
+        self.declare_parameter("policy_dir", "", ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING, read_only=True,
+            description="only files inside this directory may be loaded (empty: any)"))
+        self.declare_parameter("env", "", ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING, read_only=True, description="env id whose dims policies must fit"))
+        self.declare_parameter("log_throttle_s", 1.0, ParameterDescriptor(
+            type=ParameterType.PARAMETER_DOUBLE, description="seconds between repeated bad-input log lines"))
+        self.policy_dir = self.get_parameter("policy_dir").value or None
+        self.env_id = self.get_parameter("env").value or None
+        self.throttle = float(self.get_parameter("log_throttle_s").value)
+        self.obs_dim = self.act_dim = None
+        if self.env_id:
+            from sim_bridge.envs import env_info
+
+            info = env_info(self.env_id)
+            self.obs_dim, self.act_dim = info.obs_dim, info.act_dim
+        first = validate(self.get_parameter("policy").value, self.policy_dir, self.obs_dim, self.act_dim,
+                         self.env_id)  # SwapRejected ends the node before it serves anything
+        self.obs_dim, self.act_dim = first.policy.card.obs_dim, first.policy.card.act_dim
+        self.active: Candidate = first
+        self._pending: Candidate | None = None
+        self._lock = threading.Lock()  # guards _pending between the parameter and control threads
+        self.counts = {"observations": 0, "actions": 0, "bad_length": 0, "non_finite": 0, "swaps": 0,
+                       "rejected_swaps": 0}
+        self._lat = np.zeros(LATENCY_WINDOW)
+        # --- entities -------------------------------------------------------------------
+        # The observation callback has a group of its own, so that the parameter services
+        # (default group) run on the executor's other thread: validation never blocks control.
+        control = MutuallyExclusiveCallbackGroup()
+        self.action_pub = self.create_publisher(JointState, topics.ACTION, topics.qos("loop"))
+        self.active_pub = self.create_publisher(String, topics.ACTIVE_POLICY, topics.qos("latched"))
+        self.status_pub = self.create_publisher(String, topics.POLICY_STATUS, topics.qos("latched"))
+        self.create_subscription(JointState, topics.OBSERVATION, self.on_observation, topics.qos("loop"),
+                                 callback_group=control)
+        self.create_timer(1.0, self.publish_status)
+        self.add_on_set_parameters_callback(self.on_set_parameters)
+        self._action = JointState()
+        self._publish_active(since_stamp=None)
+        card = first.policy.card
+        self.get_logger().info(f"serving {first.path} ({card.spec.kind} {card.spec.algo}, {card.env_id}, "
+                               f"sha256 {first.policy.sha256[:12]})")
+
+    # --- control path -----------------------------------------------------------------
+    def on_observation(self, msg: JointState) -> None:
+        t0 = time.perf_counter()
+        if self._pending is not None:
+            with self._lock:
+                self.active, self._pending = self._pending, None
+            self.counts["swaps"] += 1
+            self._publish_active(since_stamp=msg.header.stamp)
+        self.counts["observations"] += 1
+        obs = np.frombuffer(msg.position, dtype=np.float64)
+        if obs.shape[0] != self.obs_dim:
+            self.counts["bad_length"] += 1
+            self.get_logger().warning(
+                f"observation has {obs.shape[0]} values, the policy expects {self.obs_dim}: no action sent "
+                f"({self.counts['bad_length']} so far)", throttle_duration_sec=self.throttle)
+            return
+        if not np.isfinite(obs).all():
+            self.counts["non_finite"] += 1
+            self.get_logger().warning(f"observation holds NaN or Inf: no action sent "
+                                      f"({self.counts['non_finite']} so far)", throttle_duration_sec=self.throttle)
+            return
+        action = self.active.actor(obs.astype(np.float32))
+        out = self._action
+        out.header.stamp = msg.header.stamp
+        out.effort = array.array("d", action.astype(np.float64).tobytes())
+        self.action_pub.publish(out)
+        n = self.counts["actions"]
+        self._lat[n % LATENCY_WINDOW] = time.perf_counter() - t0
+        self.counts["actions"] = n + 1
+
+    # --- parameters (executor's other thread) -------------------------------------------
+    def on_set_parameters(self, params) -> SetParametersResult:
+        for p in params:
+            if p.name == "log_throttle_s":
+                if p.type_ != p.Type.DOUBLE or not p.value > 0:
+                    return SetParametersResult(successful=False, reason="log_throttle_s must be a double > 0")
+                self.throttle = float(p.value)
+            elif p.name == "policy":
+                if p.type_ != p.Type.STRING:
+                    return SetParametersResult(successful=False, reason=f"policy must be a string path, got {p.type_.name}")
+                try:
+                    cand = validate(p.value, self.policy_dir, self.obs_dim, self.act_dim, self.env_id)
+                except SwapRejected as e:
+                    self.counts["rejected_swaps"] += 1
+                    self.get_logger().warning(f"swap rejected: {e}")
+                    return SetParametersResult(successful=False, reason=str(e))
+                with self._lock:
+                    self._pending = cand
+                self.get_logger().info(f"swap accepted: {cand.path} (sha256 {cand.policy.sha256[:12]}), "
+                                       "active from the next observation")
+        return SetParametersResult(successful=True)
+
+    # --- reporting ----------------------------------------------------------------------
+    def _publish_active(self, since_stamp) -> None:
+        a = self.active
+        c = a.policy.card
+        d = {"path": a.path, "sha256": a.policy.sha256, "env": c.env_id, "kind": c.spec.kind, "algo": c.spec.algo,
+             "since_stamp_ns": None if since_stamp is None else topics.stamp_to_ns(since_stamp),
+             "since_observation": self.counts["observations"], "swaps": self.counts["swaps"]}
+        self.active_pub.publish(String(data=json.dumps(d)))
+
+    def status(self) -> dict:
+        n = min(self.counts["actions"], LATENCY_WINDOW)
+        lat = self._lat[:n] * 1e3
+        d = dict(self.counts)
+        if n:
+            d["latency_ms"] = {f"p{q}": float(np.percentile(lat, q)) for q in (50, 95, 99)} | {"max": float(lat.max())}
+        return d
+
+    def publish_status(self) -> None:
+        self.status_pub.publish(String(data=json.dumps(self.status())))
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the node until SIGINT/SIGTERM; 2 if the initial policy is rejected.
+
+    (rclpy 7 / Jazzy has no `with rclpy.init()`; init and try_shutdown bracket the node.)
+    """
+    ensure_local_discovery()
+    rclpy.init(args=args)
+    node = None
+    try:
+        try:
+            node = PolicyNode()
+        except SwapRejected as e:
+            print(f"qmlp policy-node: error: {e}", flush=True)
+            return 2
+        executor = MultiThreadedExecutor(num_threads=2)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            print("policy_node counts: " + json.dumps(node.status()), flush=True)
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

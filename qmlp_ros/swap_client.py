@@ -1,0 +1,36 @@
+"""Setting a policy node's `policy` parameter through the standard parameter service."""
+
+from __future__ import annotations
+
+import rclpy
+from rclpy.parameter import Parameter
+
+from sim_bridge.ros_env import ensure_local_discovery
+
+
+def swap(policy: str, node_name: str = "policy_node", timeout: float = 10.0, argv: list[str] | None = None,
+         ) -> tuple[bool, str]:
+    """(accepted, reason) from the node's SetParametersResult; (False, why) if the node is not there."""
+    from rclpy.parameter_client import AsyncParameterClient
+
+    ensure_local_discovery()
+    context = rclpy.Context()
+    rclpy.init(args=argv, context=context)
+    try:
+        node = rclpy.create_node("qmlp_swap", context=context, start_parameter_services=False)
+        try:
+            client = AsyncParameterClient(node, node_name)
+            if not client.wait_for_services(timeout_sec=timeout):
+                return False, f"no node {node_name!r} answering parameter services within {timeout:g} s"
+            future = client.set_parameters([Parameter("policy", Parameter.Type.STRING, policy)])
+            executor = rclpy.executors.SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            executor.spin_until_future_complete(future, timeout_sec=timeout)
+            if not future.done():
+                return False, f"{node_name} did not answer within {timeout:g} s"
+            result = future.result().results[0]
+            return bool(result.successful), (result.reason or policy)
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
