@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -73,3 +74,22 @@ def evaluate(act, env_id: str, episodes: int = 10, seed: int = 0, action_noise: 
     finally:
         if own:
             core.close()
+
+
+def evaluate_policy_file(path: str | Path, env_id: str | None = None, episodes: int = 10, seed: int = 0,
+                         action_noise: float = 0.0, obs_noise: float = 0.0) -> EvalResult:
+    """Evaluate a policy file on `env_id` (default: the env on its card), with the paper's noise.
+
+    Raises PolicyFileError for a bad file or one whose dims do not fit the env, EnvError for
+    an env that cannot be made, ValueError for a negative noise sigma.
+    """
+    from policies.policy_file import PolicyFileError, load_policy
+    from sim_bridge.envs import env_info
+
+    card_env = load_policy(path).card.env_id if env_id is None else None
+    env_id = env_id or card_env
+    if not env_id:
+        raise PolicyFileError(path, "its card names no env; pass one (--env ID)")
+    info = env_info(env_id)
+    policy = load_policy(path, obs_dim=info.obs_dim, act_dim=info.act_dim, env_id=env_id)
+    return evaluate(policy.numpy_actor(), env_id, episodes, seed, action_noise=action_noise, obs_noise=obs_noise)

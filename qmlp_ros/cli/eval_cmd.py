@@ -1,0 +1,59 @@
+"""`qmlp eval POLICY`: deterministic episodes of a policy file, optionally under the paper's noise.
+
+Action noise:      a' = clip(a + clip(N(0, sigma), -0.5, 0.5), low, high)
+Observation noise: s' = s + clip(N(0, sigma), -0.5, 0.5), on every observation the policy sees
+Episode i is seeded SEED + i (the env and both noise streams), so a result is reproducible.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from .common import print_json
+from .errors import CLIError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("eval", help="evaluate a policy file (optionally with action/observation noise)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("policy", metavar="POLICY", help="a .safetensors policy file (e.g. RUN_DIR/best.safetensors)")
+    p.add_argument("--episodes", type=int, default=10, help="deterministic episodes (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="episode i is seeded SEED + i (default 0)")
+    p.add_argument("--env", help="Gymnasium env id (default: the env on the policy's card)")
+    p.add_argument("--action-noise", type=float, default=0.0, metavar="SIGMA",
+                   help="std of the clipped Gaussian added to each action (paper: 0.05..0.25; default 0)")
+    p.add_argument("--obs-noise", type=float, default=0.0, metavar="SIGMA",
+                   help="std of the clipped Gaussian added to each observation (paper: 0.01..0.05; default 0)")
+    p.add_argument("--json", action="store_true", help="print a JSON object with per-episode returns and lengths")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from policies.policy_file import PolicyFileError, load_policy
+    from sim_bridge.envs import EnvError
+    from training.evaluate import evaluate_policy_file
+
+    if args.episodes < 1:
+        raise CLIError(f"--episodes must be >= 1, got {args.episodes}")
+    try:
+        env = args.env or load_policy(args.policy).card.env_id
+        res = evaluate_policy_file(args.policy, env_id=env, episodes=args.episodes, seed=args.seed,
+                                   action_noise=args.action_noise, obs_noise=args.obs_noise)
+    except (PolicyFileError, EnvError) as e:
+        raise CLIError(str(e)) from None
+    except ValueError as e:  # a negative or non-finite noise sigma
+        raise CLIError(f"{e}; pass a sigma >= 0") from None
+    if args.json:
+        print_json({"policy": args.policy, "env": env, "seed": args.seed, "action_noise": args.action_noise,
+                    "obs_noise": args.obs_noise, "returns": res.returns.tolist(),
+                    "lengths": [e.length for e in res.episodes], **res.to_dict()})
+        return 0
+    noise = [f"action noise {args.action_noise:g}"] * bool(args.action_noise) + \
+        [f"obs noise {args.obs_noise:g}"] * bool(args.obs_noise)
+    print(f"{args.policy} on {env}" + (f" ({', '.join(noise)})" if noise else "") + f", seed {args.seed}:")
+    for e in res.episodes:
+        print(f"  episode {e.episode:>3} (seed {e.seed}): return {e.ret:10.2f}  length {e.length}")
+    print(f"mean return {res.mean:.2f} +- {res.std:.2f} over {len(res.episodes)} episodes, "
+          f"mean length {res.mean_length:.1f}")
+    return 0
+

@@ -1,0 +1,61 @@
+"""`qmlp sweep CONFIG`: train the cross product envs x algos x actors x seeds of a YAML config,
+one `qmlp train` run per directory; finished runs are skipped and unfinished ones resumed, so
+running the same command again continues a stopped sweep. See configs/paper-full.yaml.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from .errors import CLIError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("sweep", help="train envs x algos x actors x seeds, locally or on Ray", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("config", metavar="CONFIG", help="YAML sweep config (keys: out, envs, algos, actors, seeds, "
+                   "steps, preset, train)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local: parallel processes here; ray: Ray tasks (default local)")
+    p.add_argument("--address", metavar="ADDR", help="Ray cluster address (e.g. ray://head:10001, auto); "
+                   "'local' or none starts a local Ray instance")
+    p.add_argument("--jobs", type=int, help="runs at a time (default: one per core; ray: CPUs of a local instance)")
+    p.add_argument("--out", metavar="DIR", help="folder of the run directories (default: the config's out)")
+    p.add_argument("--dry-run", action="store_true", help="print each run's status and command, run nothing")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from training.sweep import SweepConfigError, load_sweep_config, plan, run_local, run_ray
+
+    if args.jobs is not None and args.jobs < 1:
+        raise CLIError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.address and args.backend != "ray":
+        raise CLIError("--address is for --backend ray")
+    try:
+        cfg = load_sweep_config(args.config)
+        planned = plan(cfg, args.out)
+    except SweepConfigError as e:
+        raise CLIError(str(e)) from None
+    todo = [p for p in planned if p.status != "done"]
+    counts = {s: sum(p.status == s for p in planned) for s in ("done", "resume", "new")}
+    print(f"sweep {args.config}: {len(planned)} runs in {planned[0].run_dir.parent if planned else '-'}: "
+          f"{counts['done']} done, {counts['resume']} to resume, {counts['new']} new")
+    if args.dry_run:
+        for p in planned:
+            print(f"  {p.status:>6}  {p.spec.name}" + (f"  qmlp {' '.join(p.args)}" if p.args else ""))
+        return 0
+    if not todo:
+        return 0
+    try:
+        if args.backend == "local":
+            results = run_local(todo, args.jobs or os.cpu_count() or 1)
+        else:
+            results = run_ray(todo, args.address, args.jobs)
+    except SweepConfigError as e:
+        raise CLIError(str(e)) from None
+    failed = sorted(name for name, rc in results.items() if rc != 0)
+    print(f"{len(results) - len(failed)} of {len(results)} runs finished" + (f"; failed: {', '.join(failed)}" if failed
+                                                                              else ""))
+    return 1 if failed else 0
