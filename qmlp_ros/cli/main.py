@@ -18,6 +18,8 @@ COMMAND_MODULES = [
     "qmlp_ros.cli.train_cmd",
     "qmlp_ros.cli.eval_cmd",
     "qmlp_ros.cli.report_cmd",
+    "qmlp_ros.cli.robustness_cmd",
+    "qmlp_ros.cli.sweep_cmd",
     "qmlp_ros.cli.arch_cmd",
     "qmlp_ros.cli.policy_cmd",
     "qmlp_ros.cli.ros_cmd",
