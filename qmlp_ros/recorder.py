@@ -1,0 +1,343 @@
+"""The recorder: the loop's topics into a rosbag2-compatible bag, losing nothing.
+
+`qmlp record [--topics T ...] [--out DIR] [--meta KEY=VALUE ...] [--ros-args ...]`
+
+Subscribes raw (the CDR bytes go to the file as received, never deserialised) to the
+chosen topics, by default every topic of sim_bridge.topics.TOPICS, and writes them with
+qmlp_ros.bag.writer.BagWriter (layout: qmlp_ros/bag/__init__.py). Topics outside the
+contract are subscribed when they appear on the graph, with the type they are published with.
+
+| topics            | subscription QoS                       | why                                              |
+|-------------------|----------------------------------------|--------------------------------------------------|
+| loop, clock       | reliable, volatile, keep last `depth`  | as the publishers offer; `depth` (10,000) rides   |
+|                   |                                        | out seconds of a descheduled recorder at 1 kHz   |
+| latched, events   | reliable, transient local, keep last `depth` | a late recorder still gets the current value and past episode events |
+| not in contract   | reliable, volatile, keep last `depth`  | matches reliable and best-effort publishers      |
+
+Recording guarantees:
+- **Nothing lost at lockstep rates.** The standalone process does not use an rclpy executor:
+  it waits on all subscriptions in one wait set and, when woken, takes every queued message
+  of every topic (`take_message`, C) before waiting again; per message the Python work is a
+  dict lookup and `mcap` appending a record. Measured with 6 topics on 2 shared cores:
+  see the report of issue 6 / tests/test_recorder.py. The rclpy SingleThreadedExecutor lost
+  messages at 5,000 steps/s (30,000 msg/s) where this loop lost none.
+- **A SIGKILL loses at most `flush_period` (0.5 s).** The chunk in progress is closed and
+  written to the OS at least that often; `qmlp bag recover` rebuilds the summary after a kill.
+- **SIGINT and SIGTERM finish the bag.** Queued messages are drained, then the summary,
+  statistics, final metadata records and metadata.yaml are written; exit status 0.
+
+Run metadata (MCAP metadata record `qmlp_run`, and `custom_data` of metadata.yaml with a
+`qmlp.` prefix): the `--meta` pairs; `project_version`, `git_revision`, `recorder_started`;
+and, taken from the latched topics as they arrive: `active_policies` (every message of
+/qmlp/active_policy), `policy_sha256` (their distinct sha256s), `perturbations_published`,
+`bridge_status` (the last of each), `env`/`seed`/`mode` if the bridge states them and
+`--meta` did not; at close `recorded_counts` (messages per topic).
+
+At exit it prints the per-topic counts (its own) and a last line `recorded: {json}`.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sim_bridge import topics as contract
+
+from .bag import qos_yaml, schema
+from .bag.metadata import BagMetadata
+from .bag.writer import BagWriter
+
+DEFAULT_DEPTH = 10_000
+FLUSH_PERIOD_S = 0.5
+GRAPH_POLL_S = 1.0
+_JSON_TOPICS = (contract.ACTIVE_POLICY, contract.PERTURBATIONS, contract.BRIDGE_STATUS, contract.EPISODE)
+
+
+@dataclass
+class _Topic:
+    name: str
+    type: str = ""
+    kind: str = ""
+    """QoS key of the contract, '' for other topics"""
+    sub: Any = None
+    msg_class: Any = None
+    channel: int | None = None
+    count: int = 0
+    is_json: bool = False
+
+
+@dataclass
+class _Latched:
+    """What the recorder learns from the latched/event topics, for the run metadata."""
+
+    active_policies: list[Any] = field(default_factory=list)
+    values: dict[str, Any] = field(default_factory=dict)
+
+
+def subscription_qos(kind: str, depth: int):
+    """The recorder's QoS for a contract QoS kind ('' for topics outside the contract)."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    transient = kind in ("latched", "events")
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if transient else DurabilityPolicy.VOLATILE)
+
+
+class Recorder:
+    """Subscriptions of one node into one BagWriter.
+
+    Composable: each subscription also has a callback, so the recorder runs in any rclpy
+    executor (`Recorder(node, bag, use_timer=True)`, then spin); `run_loop()` is the faster
+    standalone way the `qmlp record` process uses.
+    """
+
+    def __init__(self, node, bag: BagWriter, topic_names: list[str] | None = None, depth: int = DEFAULT_DEPTH,
+                 flush_period: float = FLUSH_PERIOD_S, use_timer: bool = False) -> None:
+        self.node, self.bag, self.depth, self.flush_period = node, bag, depth, flush_period
+        names = list(topic_names) if topic_names else [t.name for t in contract.TOPICS]
+        self.topics: list[_Topic] = []
+        for name in dict.fromkeys(names):
+            try:
+                spec = contract.topic(name)
+                t = _Topic(name, spec.type, spec.qos)
+            except KeyError:
+                t = _Topic(name)
+            t.is_json = name in _JSON_TOPICS
+            self.topics.append(t)
+            if t.type:
+                self._subscribe(t)
+        self.latched = _Latched()
+        self.started = time.monotonic()
+        self._last_flush = time.monotonic()
+        self._last_graph_poll = 0.0
+        if use_timer:
+            node.create_timer(flush_period, self.flush)
+            node.create_timer(GRAPH_POLL_S, self.resolve_pending)
+
+    # --- subscriptions --------------------------------------------------------------------
+    def _subscribe(self, t: _Topic) -> None:
+        t.msg_class = schema.message_class(t.type)
+        idx = self.topics.index(t)
+        t.sub = self.node.create_subscription(t.msg_class, t.name, lambda data, info: self.on_message(idx, data, info),
+                                              subscription_qos(t.kind, self.depth), raw=True)
+
+    @property
+    def pending(self) -> list[str]:
+        """Requested topics not yet on the graph (their type is unknown until a publisher appears)."""
+        return [t.name for t in self.topics if t.sub is None]
+
+    def resolve_pending(self) -> bool:
+        """Subscribe to requested topics that have appeared; True if any was added."""
+        self._last_graph_poll = time.monotonic()
+        if not self.pending:
+            return False
+        types = dict(self.node.get_topic_names_and_types())
+        added = False
+        for t in self.topics:
+            if t.sub is None and types.get(t.name):
+                t.type = types[t.name][0]
+                try:
+                    self._subscribe(t)
+                    added = True
+                except schema.SchemaError as e:
+                    self.node.get_logger().error(f"cannot record {t.name}: {e}")
+                    t.type = ""
+        return added
+
+    # --- the per-message path: keep it tiny -----------------------------------------------
+    def on_message(self, idx: int, data: bytes, info: dict) -> None:
+        t = self.topics[idx]
+        if t.channel is None:
+            t.channel = self._open_channel(t)
+        log_time = info.get("received_timestamp") or time.time_ns()
+        self.bag.write(t.channel, data, log_time, info.get("source_timestamp") or log_time,
+                       info.get("publication_sequence_number") or 0)
+        t.count += 1
+        if t.is_json:
+            self._note_json(t, data)
+
+    def _open_channel(self, t: _Topic) -> int:
+        # The offers of the publishers known now (rosbag2 records the same: one map per publisher).
+        offers = [qos_yaml.profile_dict(i.qos_profile) for i in self.node.get_publishers_info_by_topic(t.name)]
+        if not offers and t.kind:
+            offers = [qos_yaml.profile_dict(contract.qos(t.kind))]
+        return self.bag.add_topic(t.name, t.type, offers)
+
+    def _note_json(self, t: _Topic, data: bytes) -> None:
+        from rclpy.serialization import deserialize_message
+
+        try:
+            value = json.loads(deserialize_message(data, t.msg_class).data)
+        except (ValueError, AttributeError, TypeError):
+            return
+        if t.name == contract.ACTIVE_POLICY:
+            self.latched.active_policies.append(value)
+        elif t.name == contract.PERTURBATIONS:
+            self.latched.values["perturbations_published"] = value
+        elif t.name == contract.BRIDGE_STATUS:
+            self.latched.values["bridge_status"] = value
+        if isinstance(value, dict) and t.name in (contract.BRIDGE_STATUS, contract.EPISODE):
+            for key in ("env", "seed", "mode"):
+                if key in value:
+                    self.latched.values.setdefault(key, value[key])
+
+    # --- flushing and closing -------------------------------------------------------------
+    def flush(self) -> None:
+        self.bag.flush()
+        self._last_flush = time.monotonic()
+
+    def counts(self) -> dict[str, int]:
+        return {t.name: t.count for t in self.topics}
+
+    def close(self) -> BagMetadata:
+        """Register topics that got no message (so the bag lists them), add run metadata, finish."""
+        for t in self.topics:
+            if t.channel is None and t.type:
+                t.channel = self._open_channel(t)
+        run: dict[str, Any] = {}
+        if self.latched.active_policies:
+            run["active_policies"] = self.latched.active_policies
+            shas = [p.get("sha256") for p in self.latched.active_policies if isinstance(p, dict) and p.get("sha256")]
+            run["policy_sha256"] = list(dict.fromkeys(shas))
+        for k, v in self.latched.values.items():
+            if k not in self.bag.run_metadata:
+                run[k] = v
+        run["recorded_counts"] = self.counts()
+        self.bag.update_run_metadata(run)
+        return self.bag.close()
+
+    # --- the standalone loop --------------------------------------------------------------
+    def drain(self) -> int:
+        """Take every queued message of every subscription; returns how many."""
+        n = 0
+        for idx, t in enumerate(self.topics):
+            if t.sub is None:
+                continue
+            take, cls = t.sub.handle.take_message, t.msg_class
+            while True:
+                r = take(cls, True)
+                if r is None:
+                    break
+                self.on_message(idx, r[0], r[1])
+                n += 1
+        return n
+
+    def run_loop(self, should_stop, max_wait_s: float = 0.05) -> None:
+        """Record until should_stop() is true, then drain what is queued.
+
+        One wait set over all subscriptions (rclpy's wait_for_message uses the same API):
+        one wake-up takes everything queued, where an executor pays its overhead per message.
+        """
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+        ws = None
+        while not should_stop():
+            now = time.monotonic()
+            if now - self._last_graph_poll >= GRAPH_POLL_S and self.resolve_pending():
+                ws = None
+            if ws is None:
+                subs = [t.sub for t in self.topics if t.sub is not None]
+                ws = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, self.node.context.handle)
+            ws.clear_entities()
+            for s in subs:
+                ws.add_subscription(s.handle)
+            timeout = max(0.0, min(max_wait_s, self.flush_period - (now - self._last_flush)))
+            ws.wait(int(timeout * 1e9))
+            self.drain()
+            if time.monotonic() - self._last_flush >= self.flush_period:
+                self.flush()
+        # Final drain: what DDS already delivered belongs in the bag.
+        quiet_since = time.monotonic()
+        while time.monotonic() - quiet_since < 0.1:
+            if self.drain():
+                quiet_since = time.monotonic()
+            else:
+                time.sleep(0.01)
+
+
+# --- entry point -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RecordConfig:
+    out: str
+    """bag directory to create (must not exist, or be empty)"""
+    topics: tuple[str, ...] = ()
+    """topics to record; empty: every topic of sim_bridge.topics.TOPICS"""
+    meta: tuple[tuple[str, str], ...] = ()
+    """run metadata pairs, stored as given"""
+    depth: int = DEFAULT_DEPTH
+    """subscription history depth per topic (messages)"""
+    flush_period: float = FLUSH_PERIOD_S
+    """seconds between chunk flushes: at most this much is lost to a SIGKILL"""
+    duration: float = 0.0
+    """stop after this many seconds (0: until SIGINT/SIGTERM)"""
+
+
+def project_facts() -> dict[str, str]:
+    """project_version and git_revision (of the checkout this code runs from, if it is one)."""
+    from importlib import metadata
+
+    try:
+        version = metadata.version("qmlp-ros")
+    except metadata.PackageNotFoundError:
+        version = "unknown"
+    try:
+        root = Path(__file__).resolve().parent.parent
+        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=5).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        rev = (rev + ("-dirty" if dirty else "")) if rev else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        rev = "unknown"
+    return {"project_version": version, "git_revision": rev}
+
+
+def record(cfg: RecordConfig, ros_args: list[str] | None = None, out=print) -> BagMetadata:
+    """Run the recorder until SIGINT/SIGTERM (or cfg.duration); returns the finished bag's metadata."""
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    from sim_bridge.ros_env import ensure_local_discovery
+
+    ensure_local_discovery()
+    stop = {"signal": None}
+
+    def on_signal(signum, _frame):
+        stop["signal"] = signum
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    run_meta: dict[str, Any] = dict(cfg.meta) | project_facts() | {
+        "recorder_started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    bag = BagWriter(cfg.out, run_metadata=run_meta)
+    deadline = time.monotonic() + cfg.duration if cfg.duration > 0 else None
+    rclpy.init(args=["qmlp-record", *(ros_args or [])], signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        node = rclpy.create_node("qmlp_recorder", start_parameter_services=False)
+        try:
+            rec = Recorder(node, bag, list(cfg.topics), cfg.depth, cfg.flush_period)
+            out(f"recording {len(rec.topics)} topics to {bag.dir}")
+            try:
+                rec.run_loop(lambda: stop["signal"] is not None or (deadline is not None
+                                                                    and time.monotonic() >= deadline))
+            finally:
+                meta = rec.close()
+        finally:
+            node.destroy_node()
+    finally:
+        if not bag.closed:
+            bag.close()
+        rclpy.try_shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
+    counts = meta.counts()
+    width = max((len(k) for k in counts), default=0)
+    out(f"{bag.dir}: {meta.message_count} messages, {meta.duration_ns / 1e9:.2f} s")
+    for name, n in counts.items():
+        out(f"  {name:<{width}}  {n:>9}")
+    out("recorded: " + json.dumps({"bag": str(bag.dir), "messages": meta.message_count, "counts": counts}))
+    return meta
