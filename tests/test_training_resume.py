@@ -1,0 +1,104 @@
+"""Kill a real `qmlp train` process with SIGKILL, resume it, and compare with uninterrupted runs.
+
+Same seed, same machine: the same progress.csv (but for the wall-clock columns), whether the
+run was killed and resumed or not, and every evaluation step exactly once.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from policies.policy_file import load_policy
+from training.config import TrainConfig
+from training.loop import train
+from training.progress import read_progress
+
+# Evaluations every 100 steps, mid-episode too (Pendulum episodes are 200 steps); checkpoints at
+# episode ends after every 200 steps: evaluations past the last checkpoint exist when it is killed.
+CFG = dict(env="Pendulum-v1", algo="td3", actor="qmlp", seed=3, steps=1600, start_steps=200, batch_size=32,
+           hidden=32, critic_hidden=64, eval_every=100, eval_episodes=1, checkpoint_every=200, buffer_size=10_000)
+DETERMINISTIC = ("step", "eval_mean_return", "eval_std_return", "eval_mean_length", "episodes", "updates")
+
+
+def cli_args(cfg: dict) -> list[str]:
+    return [f"--{k.replace('_', '-')}={v}" for k, v in cfg.items()]
+
+
+def table(run_dir: Path) -> list[tuple]:
+    return [tuple(r[c] for c in DETERMINISTIC) for r in read_progress(run_dir / "progress.csv")]
+
+
+def latest_step(run_dir: Path) -> int:
+    p = run_dir / "checkpoint" / "latest.json"
+    try:
+        return int(json.loads(p.read_text())["step"])
+    except (FileNotFoundError, json.JSONDecodeError):
+        return -1
+
+
+def last_eval_step(run_dir: Path) -> int:
+    try:
+        lines = (run_dir / "progress.csv").read_text().splitlines()
+        return int(lines[-1].split(",")[0]) if len(lines) > 1 else -1
+    except (FileNotFoundError, ValueError, IndexError):
+        return -1
+
+
+def child(args: list[str], log: Path) -> subprocess.Popen:
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", "qmlp_ros", "train", *args], stdout=open(log, "wb"),  # noqa: SIM115
+                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> list[tuple]:
+    d = tmp_path_factory.mktemp("reference")
+    train(TrainConfig(**CFG), d, progress_bar=False, log=lambda *a, **k: None)
+    return table(d)
+
+
+@pytest.mark.timeout(180)
+def test_sigkill_and_resume_gives_every_step_once_and_same_numbers(tmp_path, reference):
+    run = tmp_path / "run"
+    proc = child([*cli_args(CFG), f"--out={run}"], tmp_path / "first.log")
+    try:
+        # kill once an evaluation past the last checkpoint is on disk (it must be dropped and redone)
+        deadline = time.monotonic() + 120
+        while not (400 <= latest_step(run) < last_eval_step(run)):
+            assert proc.poll() is None, (tmp_path / "first.log").read_text()[-2000:]
+            assert time.monotonic() < deadline, "the run never got past its second checkpoint"
+            time.sleep(0.01)
+        os.kill(proc.pid, signal.SIGKILL)
+        assert proc.wait(timeout=10) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    killed_at, rows_before = latest_step(run), last_eval_step(run)
+    assert killed_at < rows_before < CFG["steps"]
+    resumed = child([f"--resume={run}"], tmp_path / "resume.log")
+    assert resumed.wait(timeout=150) == 0, (tmp_path / "resume.log").read_text()[-2000:]
+    assert f"resumed {run} at step {killed_at:,}" in (tmp_path / "resume.log").read_text()
+    got = table(run)
+    steps = [int(r[0]) for r in got]
+    assert steps == list(range(0, CFG["steps"] + 1, CFG["eval_every"]))  # every step exactly once
+    assert got == reference  # the killed-and-resumed run is the uninterrupted run
+    pol = load_policy(run / "last.safetensors", obs_dim=3, act_dim=1)
+    assert pol.card.train_steps == CFG["steps"]
+    load_policy(run / "best.safetensors", obs_dim=3, act_dim=1)
+
+
+def test_same_seed_same_progress(tmp_path, reference):
+    train(TrainConfig(**CFG), tmp_path, progress_bar=False, log=lambda *a, **k: None)
+    assert table(tmp_path) == reference
+    other = tmp_path / "other-seed"
+    train(TrainConfig(**{**CFG, "seed": 4, "steps": 400}), other, progress_bar=False, log=lambda *a, **k: None)
+    assert table(other)[1:] != reference[1:5]

@@ -1,0 +1,101 @@
+"""`qmlp sweep`: the plan (skip, resume, new), local parallel processes, and the Ray backend."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from qmlp_ros.cli.main import main
+from training.progress import read_progress
+from training.sweep import (
+    SweepConfigError,
+    load_sweep_config,
+    plan,
+    run_specs,
+    sweep_config_from_dict,
+)
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+TINY = CONFIGS / "tiny.yaml"
+
+
+def steps_of(run_dir: Path) -> list[int]:
+    return [int(r["step"]) for r in read_progress(run_dir / "progress.csv")]
+
+
+def test_paper_full_config_is_the_paper_protocol():
+    cfg = load_sweep_config(CONFIGS / "paper-full.yaml")
+    specs = run_specs(cfg)
+    assert len(specs) == 6 * 2 * 2 * 5 == 120 and cfg.steps == 1_000_000
+    assert {s.env for s in specs} == {"Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Humanoid-v5", "Walker2d-v5",
+                                      "BipedalWalker-v3"}
+    assert {s.seed for s in specs} == {0, 1, 2, 3, 4} and {s.actor for s in specs} == {"mlp", "qmlp"}
+    p = plan(cfg, "/nonexistent/sweep")[0]
+    assert p.status == "new" and p.args[:3] == ["train", "--preset", "paper"]
+    assert "--eval-every" in p.args and "5000" in p.args
+
+
+@pytest.mark.parametrize("bad, msg", [
+    ({"envs": []}, "non-empty list"),
+    ({"algos": ["ppo"]}, "expected td3 or sac"),
+    ({"actors": ["cnn"]}, "actors has 'cnn'"),
+    ({"seeds": [0, 0]}, "seeds repeat"),
+    ({"colour": "red"}, "unknown key(s) colour"),
+    ({"train": {"seed": 3}}, "set by the sweep itself"),
+    ({"train": {"lr": 3}}, "train.lr is not a qmlp train setting"),
+    ({"envs": ["Pendulum-v1"]}, "no paper preset"),
+    ({"envs": ["Pendulum-v1"], "preset": None, "train": {"batch_size": 0}}, "--batch-size must be >= 1"),
+])
+def test_bad_configs_name_the_problem(bad, msg):
+    with pytest.raises(SweepConfigError, match=msg.replace("(", r"\(").replace(")", r"\)")):
+        sweep_config_from_dict(bad)
+
+
+def test_dry_run_prints_the_plan(tmp_path, capsys):
+    assert main(["sweep", str(TINY), "--out", str(tmp_path), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "2 runs" in out and "2 new" in out and "Pendulum-v1-td3-qmlp-s0" in out
+    assert not any(tmp_path.iterdir())  # nothing ran
+
+
+@pytest.mark.timeout(200)
+def test_local_sweep_skips_finished_and_resumes_unfinished(tmp_path, capsys):
+    assert main(["sweep", str(TINY), "--out", str(tmp_path), "--jobs", "2"]) == 0
+    runs = sorted(d for d in tmp_path.iterdir() if d.is_dir())
+    assert [d.name for d in runs] == ["Pendulum-v1-td3-mlp-s0", "Pendulum-v1-td3-qmlp-s0"]
+    for d in runs:
+        assert steps_of(d) == [0, 200, 400]
+        assert json.loads((d / "config.json").read_text())["hidden"] == 32
+    logs = {d.name: (tmp_path / f"{d.name}.log").read_text() for d in runs}
+    capsys.readouterr()
+    # again: both are done, nothing starts
+    assert main(["sweep", str(TINY), "--out", str(tmp_path)]) == 0
+    assert "2 done" in capsys.readouterr().out
+    assert {d.name: (tmp_path / f"{d.name}.log").read_text() for d in runs} == logs
+    # a bigger budget: both resume from their checkpoints and evaluate each new step once
+    more = tmp_path / "more.yaml"
+    more.write_text(TINY.read_text().replace("steps: 400", "steps: 600"))
+    assert main(["sweep", str(more), "--out", str(tmp_path), "--jobs", "2"]) == 0
+    assert "2 to resume" in capsys.readouterr().out
+    for d in runs:
+        assert steps_of(d) == [0, 200, 400, 600]
+        assert "resumed" in (tmp_path / f"{d.name}.log").read_text()
+    # a run directory that holds another run is refused, not overwritten
+    shutil.copy(runs[0] / "config.json", runs[1] / "config.json")
+    assert main(["sweep", str(TINY), "--out", str(tmp_path)]) == 2
+    assert "move it away" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(240)
+def test_ray_backend_on_a_local_instance(tmp_path, capsys):
+    pytest.importorskip("ray")
+    assert main(["sweep", str(TINY), "--out", str(tmp_path), "--backend", "ray", "--address", "local",
+                 "--jobs", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "2 of 2 runs finished" in out
+    for name in ("Pendulum-v1-td3-mlp-s0", "Pendulum-v1-td3-qmlp-s0"):
+        assert steps_of(tmp_path / name) == [0, 200, 400]
+        assert (tmp_path / name / "last.safetensors").is_file()
