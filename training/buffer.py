@@ -1,6 +1,8 @@
 """The replay buffer: preallocated float32 arrays, shared zero-copy with torch for sampling.
 
-Storage is numpy (adding one transition is a few array writes, no torch dispatch); the
+It holds K seeds' buffers side by side (K = 1 for a single run), each sampled with its own
+torch.Generator, so that a seed-batched run's batches are (K, B, ...) and each seed's
+draws are those of a run of its own. Storage is numpy (adding one transition is a few array writes, no torch dispatch); the
 torch tensors are views of the same memory, so a sampled batch is one index_select per field.
 For checkpoints, the buffer is an append-only log of transitions numbered 0, 1, 2, ... ;
 slot = number mod capacity. `save_new` writes only the transitions added since the last
@@ -19,46 +21,64 @@ from torch import Tensor
 
 
 class Batch(NamedTuple):
-    obs: Tensor         # (B, obs_dim)
-    action: Tensor      # (B, act_dim)
-    reward: Tensor      # (B, 1)
-    next_obs: Tensor    # (B, obs_dim)
-    not_done: Tensor    # (B, 1), 0.0 only on true terminals, never on time limits
+    obs: Tensor         # (K, B, obs_dim)
+    action: Tensor      # (K, B, act_dim)
+    reward: Tensor      # (K, B, 1)
+    next_obs: Tensor    # (K, B, obs_dim)
+    not_done: Tensor    # (K, B, 1), 0.0 only on true terminals, never on time limits
 
 
 class ReplayBuffer:
     FIELDS = ("obs", "action", "reward", "next_obs", "not_done")
 
-    def __init__(self, obs_dim: int, act_dim: int, capacity: int, generator: torch.Generator) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int,
+                 generators: torch.Generator | list[torch.Generator]) -> None:
         self.capacity = int(capacity)
+        self.generators = [generators] if isinstance(generators, torch.Generator) else list(generators)
+        self.K = len(self.generators)
         widths = {"obs": obs_dim, "action": act_dim, "reward": 1, "next_obs": obs_dim, "not_done": 1}
-        self.np = {k: np.zeros((self.capacity, w), np.float32) for k, w in widths.items()}
-        self.t = {k: torch.from_numpy(v) for k, v in self.np.items()}
+        # np.zeros maps untouched pages lazily: memory grows as the buffer fills
+        self.np = {k: np.zeros((self.K, self.capacity, w), np.float32) for k, w in widths.items()}
+        self.t = {k: torch.from_numpy(v).view(self.K * self.capacity, v.shape[-1]) for k, v in self.np.items()}
+        self._offsets = torch.arange(self.K).mul_(self.capacity).unsqueeze_(1)
         self.total = 0
         """transitions ever added (the log's length)"""
         self.saved = 0
         """transitions already written by save_new"""
-        self.generator = generator
 
     def __len__(self) -> int:
         return min(self.total, self.capacity)
 
-    def add(self, obs, action, reward: float, next_obs, terminated: bool) -> None:
+    def add(self, obs, action, reward, next_obs, terminated) -> None:
+        """One transition per seed: obs (K, obs_dim) or (obs_dim,) when K = 1; reward, terminated (K,) or scalars."""
         i = self.total % self.capacity
-        self.np["obs"][i] = obs
-        self.np["action"][i] = action
-        self.np["reward"][i, 0] = reward
-        self.np["next_obs"][i] = next_obs
-        self.np["not_done"][i, 0] = 0.0 if terminated else 1.0
+        self.np["obs"][:, i] = obs
+        self.np["action"][:, i] = action
+        self.np["reward"][:, i, 0] = reward
+        self.np["next_obs"][:, i] = next_obs
+        self.np["not_done"][:, i, 0] = 1.0 - np.asarray(terminated, np.float32)
         self.total += 1
 
     def sample(self, batch_size: int) -> Batch:
-        idx = torch.randint(0, len(self), (batch_size,), generator=self.generator)
-        return Batch(*(self.t[k].index_select(0, idx) for k in self.FIELDS))
+        """(K, B, ...) batch; seed k's indices drawn from seed k's generator."""
+        n = len(self)
+        if self.K == 1:
+            idx = torch.randint(0, n, (batch_size,), generator=self.generators[0])
+        else:
+            idx = torch.stack([torch.randint(0, n, (batch_size,), generator=g) for g in self.generators])
+            idx = idx.add_(self._offsets).view(-1)
+        return Batch(*(self.t[k].index_select(0, idx).view(self.K, batch_size, -1) for k in self.FIELDS))
 
     # --- checkpoints ----------------------------------------------------------------
-    def save_new(self, folder: Path) -> None:
-        """Write transitions [saved, total) as segments; drop segments older than the capacity."""
+    def save_new(self, folders: Path | list[Path]) -> None:
+        """Write transitions [saved, total) as segments, seed k's into folders[k]; drop segments older than the capacity."""
+        folders = [folders] if isinstance(folders, Path) else list(folders)
+        assert len(folders) == self.K
+        for k, folder in enumerate(folders):
+            self._save_seed(k, Path(folder))
+        self.saved = self.total
+
+    def _save_seed(self, k: int, folder: Path) -> None:
         folder.mkdir(parents=True, exist_ok=True)
         start = max(self.saved, self.total - self.capacity)
         while start < self.total:
@@ -66,19 +86,25 @@ class ReplayBuffer:
             a, b = start % self.capacity, (end - 1) % self.capacity + 1
             tmp = folder / f".seg-{start:012d}-{end:012d}.tmp.npz"
             with open(tmp, "wb") as f:
-                np.savez(f, **{k: v[a:b] for k, v in self.np.items()})
+                np.savez(f, **{name: v[k, a:b] for name, v in self.np.items()})
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, folder / f"seg-{start:012d}-{end:012d}.npz")
             start = end
-        self.saved = self.total
         for seg in folder.glob("seg-*.npz"):
             _, _, e = seg.stem.split("-")
             if int(e) <= self.total - self.capacity:
                 seg.unlink()
 
-    def load(self, folder: Path, total: int) -> None:
-        """Restore the buffer as it was when `total` transitions had been added."""
+    def load(self, folders: Path | list[Path], total: int) -> None:
+        """Restore the buffer as it was when `total` transitions had been added (seed k's from folders[k])."""
+        folders = [folders] if isinstance(folders, Path) else list(folders)
+        assert len(folders) == self.K
+        for k, folder in enumerate(folders):
+            self._load_seed(k, Path(folder), total)
+        self.total = self.saved = total
+
+    def _load_seed(self, kk: int, folder: Path, total: int) -> None:
         lo = max(0, total - self.capacity)
         covered = 0
         for seg in sorted(folder.glob("seg-*.npz")):
@@ -90,9 +116,8 @@ class ReplayBuffer:
             with np.load(seg) as z:
                 for k in self.FIELDS:
                     a = first % self.capacity  # a segment never wraps, so neither does its slice
-                    self.np[k][a : a + last - first] = z[k][first - s : last - s]
+                    self.np[k][kk, a : a + last - first] = z[k][first - s : last - s]
             covered += last - first
         if covered != total - lo:
             raise FileNotFoundError(f"{folder}: replay segments cover {covered} of the {total - lo} transitions "
                                     "the checkpoint needs; the run directory is incomplete")
-        self.total = self.saved = total

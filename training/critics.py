@@ -1,9 +1,17 @@
-"""The twin critics as one stacked network: both Q-functions in each batched matmul.
+"""The fast path's shared mechanics: flat parameters, stacked critics by hand, Adam, Polyak.
 
 Critic networks are never quadratic (paper): two ReLU layers of `hidden` units, input
-(obs, action), output Q. Stacking the two critics (and, for seed-batched training, the
-critics of several seeds) along a leading dimension turns 2 x 3 small matmuls into 3
-batched ones; the mathematics is that of independent critics.
+(obs, action), output Q. All critics of a run (the twin critics, and for seed-batched
+training the twins of every seed: 2K critics, seed-major) are one stacked network, so each
+layer is one batched matmul. Its forward and backward are written out by hand: the three
+layers' backward is nine batched matmuls and a few reductions, with none of autograd's
+per-op bookkeeping (measured: see benchmarks/README.md). The mathematics is that of
+independent nn.Linear critics; `training.reference` holds that plain version and a test
+compares the two parameter by parameter.
+
+Every network's parameters live in one flat float32 tensor (`FlatParams`), with its
+gradient in another: Adam and the Polyak update are then one fused kernel each, over all
+parameters at once.
 """
 
 from __future__ import annotations
@@ -11,56 +19,182 @@ from __future__ import annotations
 import math
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 
-class StackedCritics(nn.Module):
-    """`n` independent MLP critics Q_i(s, a); forward returns (n, B, 1)."""
+class FlatParams:
+    """Named tensors that are views into one flat `data` tensor, with a flat `grad` beside it.
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, n: int = 2, init: str = "torch") -> None:
-        super().__init__()
-        self.n = n
-        dims = [obs_dim + act_dim, hidden, hidden, 1]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        for fan_in, fan_out in zip(dims, dims[1:], strict=False):
-            w = torch.empty(n, fan_in, fan_out)
-            b = torch.empty(n, 1, fan_out)
-            if init == "torch":  # nn.Linear's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weight and bias
-                bound = 1 / math.sqrt(fan_in)
-                nn.init.uniform_(w, -bound, bound)
-                nn.init.uniform_(b, -bound, bound)
-            elif init == "xavier":
-                bound = math.sqrt(6 / (fan_in + fan_out))
-                nn.init.uniform_(w, -bound, bound)
-                nn.init.zeros_(b)
-            else:
-                raise ValueError(f"critic init {init!r} unknown; expected torch or xavier")
-            self.weights.append(nn.Parameter(w))
-            self.biases.append(nn.Parameter(b))
+    `p[name]` is the parameter (a view of `data`); `g[name]` its gradient (a view of `grad`).
+    `leaves(names)` gives autograd leaves aliasing `data` whose `.grad` are the views of
+    `grad`, so `backward` accumulates straight into the flat gradient.
+    """
 
-    def forward(self, obs: Tensor, action: Tensor, members: slice = slice(None)) -> Tensor:
-        """Q-values of the critics in `members` (default all): shape (len(members), B, 1)."""
-        x = torch.cat([obs, action], dim=-1)
-        w0, b0 = self.weights[0][members], self.biases[0][members]
-        h = torch.relu(torch.baddbmm(b0, x.expand(w0.shape[0], *x.shape), w0))
-        h = torch.relu(torch.baddbmm(self.biases[1][members], h, self.weights[1][members]))
-        return torch.baddbmm(self.biases[2][members], h, self.weights[2][members])
+    def __init__(self, shapes: dict[str, tuple[int, ...]], per_seed: int = 1) -> None:
+        self.shapes = dict(shapes)
+        self.per_seed = per_seed
+        """entries of the leading dimension per seed (2 for the twin critics)"""
+        total = sum(math.prod(s) for s in self.shapes.values())
+        self.data = torch.zeros(total)
+        self.grad = torch.zeros(total)
+        self.p: dict[str, Tensor] = {}
+        self.g: dict[str, Tensor] = {}
+        o = 0
+        for name, shape in self.shapes.items():
+            n = math.prod(shape)
+            self.p[name] = self.data[o : o + n].view(shape)
+            self.g[name] = self.grad[o : o + n].view(shape)
+            o += n
 
-    def member_linear_layers(self, i: int) -> list[tuple[Tensor, Tensor]]:
-        """(weight (out, in), bias (out,)) of critic i's layers, as nn.Linear stores them."""
-        return [(w[i].T.contiguous(), b[i, 0].clone()) for w, b in zip(self.weights, self.biases, strict=True)]
+    def views_of(self, flat: Tensor) -> dict[str, Tensor]:
+        """Named views of any flat tensor laid out like `data` (e.g. Adam's moments)."""
+        out, o = {}, 0
+        for name, shape in self.shapes.items():
+            n = math.prod(shape)
+            out[name] = flat[o : o + n].view(shape)
+            o += n
+        return out
+
+    def leaves(self) -> dict[str, Tensor]:
+        out = {}
+        for name, v in self.p.items():
+            leaf = v.detach().requires_grad_(True)
+            leaf.grad = self.g[name]
+            out[name] = leaf
+        return out
+
+    def clone(self) -> FlatParams:
+        c = FlatParams(self.shapes, self.per_seed)
+        c.data.copy_(self.data)
+        return c
 
 
-def polyak_update(target: list[Tensor], source: list[Tensor], tau: float) -> None:
-    """target <- (1 - tau) target + tau source, for all tensors in one fused call."""
-    torch._foreach_lerp_(target, source, tau)
+class Adam:
+    """torch.optim.Adam's update rule (no weight decay, no amsgrad) on one flat tensor.
+
+    One call of torch's fused CPU Adam kernel per step, without torch.optim's per-step
+    Python (param groups, hooks, state lookups): the optimizer that costs 1 kernel, not 20 ops.
+    """
+
+    def __init__(self, flat: FlatParams, lr: float, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8) -> None:
+        self.flat, self.lr, self.betas, self.eps = flat, lr, betas, eps
+        self.exp_avg = torch.zeros_like(flat.data)
+        self.exp_avg_sq = torch.zeros_like(flat.data)
+        self.step_t = torch.zeros(())
+
+    def step(self) -> None:
+        self.step_t += 1
+        torch._fused_adam_([self.flat.data], [self.flat.grad], [self.exp_avg], [self.exp_avg_sq], [],
+                           [self.step_t], amsgrad=False, lr=self.lr, beta1=self.betas[0], beta2=self.betas[1],
+                           weight_decay=0.0, eps=self.eps, maximize=False)
+
+    def state_dict(self) -> dict:
+        return {"step": self.step_t.clone(), "exp_avg": self.exp_avg.clone(), "exp_avg_sq": self.exp_avg_sq.clone()}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.step_t.copy_(d["step"])
+        self.exp_avg.copy_(d["exp_avg"])
+        self.exp_avg_sq.copy_(d["exp_avg_sq"])
 
 
-def make_adam(params, lr: float) -> torch.optim.Adam:
-    """Adam with the fused CPU kernel where this torch has it (same update rule)."""
-    params = list(params)
-    try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    except (RuntimeError, TypeError):
-        return torch.optim.Adam(params, lr=lr, foreach=True)
+def polyak_update(target: FlatParams, source: FlatParams, tau: float) -> None:
+    """target <- (1 - tau) target + tau source, all parameters in one kernel."""
+    target.data.lerp_(source.data, tau)
+
+
+def critic_init(obs_dim: int, act_dim: int, hidden: int, init: str) -> list[tuple[Tensor, Tensor]]:
+    """One critic's (weight (in, out), bias (out,)) per layer, drawn as nn.Linear would.
+
+    torch: nn.Linear's default, U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weight and bias
+    (the weight drawn first, in nn.Linear's (out, in) layout, so the draws match it);
+    xavier: Xavier-uniform weight, zero bias.
+    """
+    dims = [obs_dim + act_dim, hidden, hidden, 1]
+    layers = []
+    for fan_in, fan_out in zip(dims, dims[1:], strict=False):
+        w, b = torch.empty(fan_out, fan_in), torch.empty(fan_out)
+        if init == "torch":
+            bound = 1 / math.sqrt(fan_in)
+            torch.nn.init.uniform_(w, -bound, bound)
+            torch.nn.init.uniform_(b, -bound, bound)
+        elif init == "xavier":
+            torch.nn.init.xavier_uniform_(w)
+            torch.nn.init.zeros_(b)
+        else:
+            raise ValueError(f"critic init {init!r} unknown; expected torch or xavier")
+        layers.append((w.T.contiguous(), b))
+    return layers
+
+
+class StackedCritics:
+    """`n` independent MLP critics Q_i(s, a) (n = 2 per seed, seed-major), forward and backward by hand.
+
+    Parameters (in `flat`): W0 (n, in, h), b0 (n, 1, h), W1 (n, h, h), b1 (n, 1, h), W2 (n, h, 1), b2 (n, 1, 1).
+    """
+
+    NAMES = ("W0", "b0", "W1", "b1", "W2", "b2")
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, n: int) -> None:
+        self.n, self.obs_dim, self.act_dim, self.hidden = n, obs_dim, act_dim, hidden
+        d_in = obs_dim + act_dim
+        self.flat = FlatParams({"W0": (n, d_in, hidden), "b0": (n, 1, hidden), "W1": (n, hidden, hidden),
+                                "b1": (n, 1, hidden), "W2": (n, hidden, 1), "b2": (n, 1, 1)}, per_seed=2)
+
+    def set_member(self, i: int, layers: list[tuple[Tensor, Tensor]]) -> None:
+        """Critic i's weights from (weight (in, out), bias (out,)) per layer."""
+        p = self.flat.p
+        for j, (w, b) in enumerate(layers):
+            p[f"W{j}"][i].copy_(w)
+            p[f"b{j}"][i, 0].copy_(b)
+
+    def member_linear_layers(self, i: int, p: dict[str, Tensor] | None = None) -> list[tuple[Tensor, Tensor]]:
+        """(weight (out, in), bias (out,)) of critic i's layers (of `p`, default these critics), as nn.Linear stores them."""
+        p = self.flat.p if p is None else p
+        return [(p[f"W{j}"][i].T.clone(), p[f"b{j}"][i, 0].clone()) for j in range(3)]
+
+    # --- forward / backward -------------------------------------------------------------
+    @staticmethod
+    def forward(p: dict[str, Tensor], x: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor]]:
+        """Q (m, B, 1) of the m critics whose parameters are `p` (views, m <= n), inputs x (m, B, in).
+
+        Returns Q and the activations the backward needs.
+        """
+        h1 = torch.baddbmm(p["b0"], x, p["W0"]).relu_()
+        h2 = torch.baddbmm(p["b1"], h1, p["W1"]).relu_()
+        return torch.baddbmm(p["b2"], h2, p["W2"]), (x, h1, h2)
+
+    @staticmethod
+    def backward(p: dict[str, Tensor], saved: tuple[Tensor, Tensor, Tensor], dq: Tensor,
+                 g: dict[str, Tensor] | None, need_input_grad: bool = False) -> Tensor | None:
+        """Backpropagate dL/dQ (m, B, 1): weight gradients written into `g` (if given), dL/dx returned if asked.
+
+        ReLU's derivative is taken as autograd takes it: 1 where the output is > 0, else 0.
+        """
+        x, h1, h2 = saved
+        if g is not None:
+            torch.bmm(h2.transpose(1, 2), dq, out=g["W2"])
+            torch.sum(dq, 1, keepdim=True, out=g["b2"])
+        d2 = torch.ops.aten.threshold_backward(torch.bmm(dq, p["W2"].transpose(1, 2)), h2, 0)
+        if g is not None:
+            torch.bmm(h1.transpose(1, 2), d2, out=g["W1"])
+            torch.sum(d2, 1, keepdim=True, out=g["b1"])
+        d1 = torch.ops.aten.threshold_backward(torch.bmm(d2, p["W1"].transpose(1, 2)), h1, 0)
+        if g is not None:
+            torch.bmm(x.transpose(1, 2), d1, out=g["W0"])
+            torch.sum(d1, 1, keepdim=True, out=g["b0"])
+        return torch.bmm(d1, p["W0"].transpose(1, 2)) if need_input_grad else None
+
+
+def critic_input(obs: Tensor, action: Tensor, per_seed: int) -> Tensor:
+    """(K, B, obs+act) inputs repeated for each of a seed's `per_seed` critics: (K * per_seed, B, in)."""
+    x = torch.cat([obs, action], dim=-1)
+    if per_seed == 1:
+        return x
+    K, B, d = x.shape
+    return x.unsqueeze(1).expand(K, per_seed, B, d).reshape(K * per_seed, B, d)
+
+
+def members(p: dict[str, Tensor], sl: slice) -> dict[str, Tensor]:
+    """The parameters of critics `sl` (e.g. slice(0, None, 2): the first critic of every seed); views."""
+    return {k: v[sl] for k, v in p.items()}

@@ -44,15 +44,18 @@ def actor_spec(cfg: TrainConfig, obs_dim: int, act_dim: int) -> ActorSpec:
     return ActorSpec.build(cfg.actor, obs_dim, act_dim, cfg.hidden, kappa=cfg.kappa, n_f=cfg.n_f, algo=cfg.algo)
 
 
-def make_agent(cfg: TrainConfig, spec: ActorSpec, low, high, generator: torch.Generator):
+def make_agent(cfg: TrainConfig, spec: ActorSpec, low, high, generators: list[torch.Generator],
+               seeds: list[int] | None = None):
+    """TD3 or SAC for len(generators) seeds; `seeds` (one per generator) seeds each one's initialisation."""
     from .sac import SAC
     from .td3 import TD3
 
-    return (TD3 if cfg.algo == "td3" else SAC)(cfg, spec, low, high, generator)
+    return (TD3 if cfg.algo == "td3" else SAC)(cfg, spec, low, high, generators, seeds)
 
 
-def numpy_actor_of(agent) -> NumpyActor:
-    return NumpyActor(agent.actor.spec, {k: v.detach().numpy() for k, v in agent.actor.state_dict().items()})
+def numpy_actor_of(agent, k: int = 0) -> NumpyActor:
+    """Seed k's actor as the NumpyActor that evaluation and the policy node run."""
+    return NumpyActor(agent.spec, {n: v.numpy() for n, v in agent.actor_state_dict(k).items()})
 
 
 class Trainer:
@@ -75,7 +78,7 @@ class Trainer:
         torch.manual_seed(cfg.seed)  # network initialisation
         self.gen = torch.Generator().manual_seed(cfg.seed)  # replay sampling, target noise, SAC samples
         self.rng = np.random.default_rng(cfg.seed)  # random start actions, TD3 exploration noise
-        self.agent = make_agent(cfg, self.spec, self.low, self.high, self.gen)
+        self.agent = make_agent(cfg, self.spec, self.low, self.high, [self.gen])
         self.buffer = ReplayBuffer(self.info.obs_dim, self.info.act_dim, cfg.buffer_size, self.gen)
         self.eval_core = SimCore(cfg.env)
         self.t = 0
@@ -111,7 +114,7 @@ class Trainer:
                 if self.t < cfg.start_steps:
                     action = self.rng.uniform(self.low, self.high).astype(np.float32)
                 else:
-                    action = self.agent.act(torch.from_numpy(obs), self.rng).numpy()
+                    action = self.agent.act(obs[None], [self.rng])[0]
                 next_obs, reward, terminated, truncated, _ = self.env.step(action)
                 next_obs = np.asarray(next_obs, np.float32)
                 # time-limit truncation is not termination: only `terminated` cuts the bootstrap
@@ -189,7 +192,7 @@ class Trainer:
     def _save_actor(self, name: str, eval_return: float | None) -> None:
         card = PolicyCard(self.cfg.env, self.spec, self.info.action_low, self.info.action_high, init=self.cfg.init,
                           train_steps=self.t, seed=self.cfg.seed, eval_return=eval_return)
-        save_policy(self.run_dir / name, card, self.agent.actor.state_dict())
+        save_policy(self.run_dir / name, card, self.agent.actor_state_dict(0))
 
     def _checkpoint(self) -> None:
         """Full training state at an episode boundary (the env is reset right after)."""

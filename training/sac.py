@@ -1,88 +1,84 @@
 """SAC (Haarnoja et al. 2018) with automatic entropy tuning and any actor of the family.
 
 The update reads top to bottom: critic, actor, temperature, targets (the order of the
-authors' SAC code). The same mathematics as `training.reference.reference_sac_update`.
+authors' SAC code). Like TD3 it runs K seeds at once (K = 1 for a single run), each with its
+own networks, log_alpha and torch.Generator. The same mathematics as
+`training.reference.ReferenceSAC`, which a test checks parameter by parameter.
 """
 
 from __future__ import annotations
 
-import copy
 import math
 
+import numpy as np
 import torch
 
 from policies.arch import ActorSpec
-from policies.networks import make_actor
+from policies.networks import LOG_STD_MAX, LOG_STD_MIN
 
 from .buffer import Batch
 from .config import TrainConfig
-from .critics import StackedCritics, make_adam, polyak_update
+from .critics import Adam, FlatParams, StackedCritics, critic_input, polyak_update
+from .stacked import StackedAgent
+
+Q = StackedCritics
 
 
-class SAC:
-    def __init__(self, cfg: TrainConfig, spec: ActorSpec, low, high, generator: torch.Generator) -> None:
-        self.cfg, self.g = cfg, generator
-        self.actor = make_actor(spec, low, high, cfg.init)
-        self.critic = StackedCritics(spec.obs_dim, spec.act_dim, cfg.critic_hidden, 2, init="xavier")
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.actor_params = list(self.actor.parameters())
-        self.critic_params = list(self.critic.parameters())
-        self.critic_target_params = list(self.critic_target.parameters())
-        self.log_alpha = torch.tensor([math.log(cfg.init_alpha)], requires_grad=True)
+class SAC(StackedAgent):
+    critic_init = "xavier"
+
+    def __init__(self, cfg: TrainConfig, spec: ActorSpec, low, high, generators: list[torch.Generator],
+                 seeds: list[int] | None = None) -> None:
+        super().__init__(cfg, spec, low, high, generators, seeds)
+        self.alpha_flat = FlatParams({"log_alpha": (self.K,)})
+        self.alpha_flat.data.fill_(math.log(cfg.init_alpha))
+        self.log_alpha = self.alpha_flat.p["log_alpha"]
         self.target_entropy = -float(spec.act_dim) if cfg.target_entropy is None else cfg.target_entropy
-        self.actor_opt = make_adam(self.actor_params, cfg.actor_lr)
-        self.critic_opt = make_adam(self.critic_params, cfg.critic_lr)
-        self.alpha_opt = make_adam([self.log_alpha], cfg.alpha_lr)
-        self.act_dim = spec.act_dim
-        self.updates = 0
-        self.last = {}
+        self.alpha_opt = Adam(self.alpha_flat, cfg.alpha_lr)
+        self.nets = {"actor": self.actor.flat, "critic": self.critic.flat, "critic_target": self.critic_target,
+                     "log_alpha": self.alpha_flat}
+        self.opts = {"actor_opt": (self.actor_opt, self.actor.flat), "critic_opt": (self.critic_opt, self.critic.flat),
+                     "alpha_opt": (self.alpha_opt, self.alpha_flat)}
+        self._scale_np, self._offset_np = self.actor.scale.numpy(), self.actor.offset.numpy()
 
-    def act(self, obs: torch.Tensor, rng) -> torch.Tensor:
-        """Exploration action: a sample of the squashed Gaussian policy."""
-        with torch.inference_mode():
-            eps = torch.randn((*obs.shape[:-1], self.act_dim), generator=self.g)
-            return self.actor.sample(obs, eps)[0]
+    def act(self, obs: np.ndarray, rngs=None) -> np.ndarray:
+        """Exploration actions (K, act): a sample of the squashed Gaussian policy (noise from seed k's generator)."""
+        eps = self.randn(1)[:, 0].numpy()
+        pre = self.actor.pre_tanh_np(obs)
+        mean, log_std = pre[:, : self.act_dim], np.clip(pre[:, self.act_dim :], LOG_STD_MIN, LOG_STD_MAX)
+        return np.tanh(mean + np.exp(log_std) * eps) * self._scale_np + self._offset_np
 
     def update(self, b: Batch) -> None:
-        cfg = self.cfg
-        alpha = self.log_alpha.detach().exp()
+        cfg, K, B = self.cfg, self.K, b.obs.shape[1]
+        actor, pc = self.actor, self.critic.flat.p
+        alpha = self.log_alpha.exp().view(K, 1, 1)
         # --- critic: y = r + gamma (1 - terminal) (min_i Q'_i(s', a') - alpha log pi(a'|s')) ---
-        with torch.no_grad():
-            next_a, next_logp = self.actor.sample(b.next_obs, torch.randn(b.action.shape, generator=self.g))
-            q_next = self.critic_target(b.next_obs, next_a).amin(0) - alpha * next_logp
-            y = b.reward + b.not_done * cfg.gamma * q_next
-        q = self.critic(b.obs, b.action)
-        critic_loss = (q - y).pow(2).mean(dim=(1, 2)).sum()
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
+        next_a, next_logp = actor.sample(actor.flat.p, b.next_obs, self.randn(B))
+        q_next, _ = Q.forward(self.critic_target.p, critic_input(b.next_obs, next_a, 2))
+        y = b.reward + b.not_done * cfg.gamma * (q_next.view(K, 2, B, 1).amin(1) - alpha * next_logp)
+        q, saved = Q.forward(pc, critic_input(b.obs, b.action, 2))
+        diff = q.view(K, 2, B, 1) - y.unsqueeze(1)
+        critic_loss = diff.square().mean(dim=(2, 3)).sum(1)
+        Q.backward(pc, saved, diff.mul_(2.0 / B).view(2 * K, B, 1), self.critic.flat.g)
         self.critic_opt.step()
         # --- actor: minimise alpha log pi(a|s) - min_i Q_i(s, a), a ~ pi(.|s) reparameterised ---
-        a, logp = self.actor.sample(b.obs, torch.randn(b.action.shape, generator=self.g))
-        actor_loss = (alpha * logp - self.critic(b.obs, a).amin(0)).mean()
-        grads = torch.autograd.grad(actor_loss, self.actor_params)
-        for p, g in zip(self.actor_params, grads, strict=True):
-            p.grad = g
+        self.actor.flat.grad.zero_()
+        a, logp = actor.sample(self.actor_leaves, b.obs, self.randn(B))
+        q, saved = Q.forward(pc, critic_input(b.obs, a.detach(), 2))
+        q = q.view(K, 2, B, 1)
+        q_min = q.amin(1, keepdim=True)
+        is_min = (q == q_min).float()  # amin's gradient: shared evenly between tied critics
+        dq = is_min.div_(is_min.sum(1, keepdim=True)).mul_(-1.0 / B)
+        dx = Q.backward(pc, saved, dq.view(2 * K, B, 1), None, need_input_grad=True)
+        da = dx[..., self.obs_dim:].reshape(K, 2, B, self.act_dim).sum(1)
+        torch.autograd.backward([logp, a], [alpha.expand_as(logp) / B, da])
         self.actor_opt.step()
-        # --- temperature: alpha tracks the target entropy ---
-        alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
-        self.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
+        # --- temperature: alpha tracks the target entropy; d/dlog_alpha of -log_alpha (log pi + H) ---
+        logp = logp.detach()
+        torch.mean(logp + self.target_entropy, dim=(1, 2), out=self.alpha_flat.g["log_alpha"]).neg_()
         self.alpha_opt.step()
         # --- targets ---
-        with torch.no_grad():
-            polyak_update(self.critic_target_params, self.critic_params, cfg.tau)
+        polyak_update(self.critic_target, self.critic.flat, cfg.tau)
         self.updates += 1
-        self.last.update(critic_loss=critic_loss.detach(), actor_loss=actor_loss.detach(), alpha=alpha)
-
-    def state_dict(self) -> dict:
-        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-                "critic_target": self.critic_target.state_dict(), "actor_opt": self.actor_opt.state_dict(),
-                "critic_opt": self.critic_opt.state_dict(), "alpha_opt": self.alpha_opt.state_dict(),
-                "log_alpha": self.log_alpha.detach().clone(), "updates": self.updates}
-
-    def load_state_dict(self, d: dict) -> None:
-        for k in ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt"):
-            getattr(self, k).load_state_dict(d[k])
-        with torch.no_grad():
-            self.log_alpha.copy_(d["log_alpha"])
-        self.updates = int(d["updates"])
+        actor_loss = (alpha * logp).mean(dim=(1, 2)) - q_min.mean(dim=(1, 2, 3))
+        self.last.update(critic_loss=critic_loss, actor_loss=actor_loss, alpha=alpha.view(K))

@@ -1,87 +1,75 @@
 """TD3 (Fujimoto et al. 2018) with any actor of the family; the fast update path.
 
 The update reads top to bottom: critic, then every `policy_delay` updates the actor and
-the targets. The same mathematics as `training.reference.reference_td3_update`, which
-a test checks parameter by parameter.
+the targets. It runs K seeds at once (K = 1 for a single run): every tensor has a leading
+seed dimension, each seed has its own networks, optimiser entries and torch.Generator, and
+the seeds' losses are summed, which leaves each seed's gradient its own. The same
+mathematics as `training.reference.ReferenceTD3`, which a test checks parameter by parameter.
 """
 
 from __future__ import annotations
 
-import copy
-
+import numpy as np
 import torch
 
 from policies.arch import ActorSpec
-from policies.networks import make_actor
 
 from .buffer import Batch
 from .config import TrainConfig
-from .critics import StackedCritics, make_adam, polyak_update
+from .critics import StackedCritics, critic_input, members, polyak_update
+from .stacked import StackedAgent
+
+Q = StackedCritics
 
 
-class TD3:
-    def __init__(self, cfg: TrainConfig, spec: ActorSpec, low, high, generator: torch.Generator) -> None:
-        self.cfg, self.g = cfg, generator
-        self.actor = make_actor(spec, low, high, cfg.init)
-        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
-        self.critic = StackedCritics(spec.obs_dim, spec.act_dim, cfg.critic_hidden, 2, init="torch")
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.actor_params = list(self.actor.parameters())
-        self.critic_params = list(self.critic.parameters())
-        self.actor_target_params = list(self.actor_target.parameters())
-        self.critic_target_params = list(self.critic_target.parameters())
-        self.actor_opt = make_adam(self.actor_params, cfg.actor_lr)
-        self.critic_opt = make_adam(self.critic_params, cfg.critic_lr)
-        scale = self.actor.action_scale
+class TD3(StackedAgent):
+    critic_init = "torch"
+
+    def __init__(self, cfg: TrainConfig, spec: ActorSpec, low, high, generators: list[torch.Generator],
+                 seeds: list[int] | None = None) -> None:
+        super().__init__(cfg, spec, low, high, generators, seeds)
+        self.actor_target = self.actor.flat.clone()
+        scale = self.actor.scale
         self.noise_std, self.noise_clip = cfg.target_noise * scale, cfg.noise_clip * scale
-        self.low, self.high = self.actor.action_offset - scale, self.actor.action_offset + scale
-        self.updates = 0
-        self.last = {}
+        self.nets = {"actor": self.actor.flat, "actor_target": self.actor_target, "critic": self.critic.flat,
+                     "critic_target": self.critic_target}
+        self.opts = {"actor_opt": (self.actor_opt, self.actor.flat), "critic_opt": (self.critic_opt, self.critic.flat)}
+        self._scale_np, self._offset_np = self.actor.scale.numpy(), self.actor.offset.numpy()
+        self._low_np, self._high_np = self.actor.low.numpy(), self.actor.high.numpy()
 
-    def act(self, obs: torch.Tensor, rng) -> torch.Tensor:
-        """Exploration action: actor + N(0, expl_noise * scale), clipped to the bounds."""
-        with torch.inference_mode():
-            a = self.actor(obs)
-        noise = torch.from_numpy(rng.normal(0.0, self.cfg.expl_noise, a.shape[-1]).astype("float32"))
-        return torch.clamp(a + noise * self.actor.action_scale, self.low, self.high)
+    def act(self, obs: np.ndarray, rngs: list[np.random.Generator]) -> np.ndarray:
+        """Exploration actions (K, act): actor + N(0, expl_noise * scale), clipped to the bounds."""
+        a = np.tanh(self.actor.pre_tanh_np(obs)) * self._scale_np + self._offset_np
+        noise = np.stack([rng.normal(0.0, self.cfg.expl_noise, self.act_dim) for rng in rngs]).astype(np.float32)
+        return np.clip(a + noise * self._scale_np, self._low_np, self._high_np)
 
     def update(self, b: Batch) -> None:
-        cfg = self.cfg
+        cfg, K, B = self.cfg, self.K, b.obs.shape[1]
+        actor, pc = self.actor, self.critic.flat.p
         # --- critic: y = r + gamma (1 - terminal) min_i Q'_i(s', pi'(s') + clipped noise) ---
-        with torch.no_grad():
-            noise = torch.randn(b.action.shape, generator=self.g) * self.noise_std
-            noise = torch.maximum(torch.minimum(noise, self.noise_clip), -self.noise_clip)
-            next_a = torch.clamp(self.actor_target(b.next_obs) + noise, self.low, self.high)
-            y = b.reward + b.not_done * cfg.gamma * self.critic_target(b.next_obs, next_a).amin(0)
-        q = self.critic(b.obs, b.action)
-        critic_loss = (q - y).pow(2).mean(dim=(1, 2)).sum()  # mse(Q1, y) + mse(Q2, y)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
+        noise = self.randn(B).mul_(self.noise_std)
+        noise = torch.maximum(torch.minimum(noise, self.noise_clip), -self.noise_clip)
+        next_a = torch.clamp(actor.forward(self.actor_target.p, b.next_obs) + noise, actor.low, actor.high)
+        q_next, _ = Q.forward(self.critic_target.p, critic_input(b.next_obs, next_a, 2))
+        y = b.reward + b.not_done * cfg.gamma * q_next.view(K, 2, B, 1).amin(1)
+        q, saved = Q.forward(pc, critic_input(b.obs, b.action, 2))
+        diff = q.view(K, 2, B, 1) - y.unsqueeze(1)
+        critic_loss = diff.square().mean(dim=(2, 3)).sum(1)  # per seed: mse(Q1, y) + mse(Q2, y)
+        Q.backward(pc, saved, diff.mul_(2.0 / B).view(2 * K, B, 1), self.critic.flat.g)  # d loss / d Q
         self.critic_opt.step()
         self.updates += 1
-        self.last["critic_loss"] = critic_loss.detach()
+        self.last["critic_loss"] = critic_loss
         if self.updates % cfg.policy_delay:
             return
-        # --- actor: maximise Q1(s, pi(s)); gradients for the actor's parameters only ---
-        actor_loss = -self.critic(b.obs, self.actor(b.obs), members=slice(0, 1)).mean()
-        grads = torch.autograd.grad(actor_loss, self.actor_params)
-        for p, g in zip(self.actor_params, grads, strict=True):
-            p.grad = g
+        # --- actor: maximise Q1(s, pi(s)); autograd through the actor, the critic by hand ---
+        self.actor.flat.grad.zero_()
+        a = actor.forward(self.actor_leaves, b.obs)
+        q1p = members(pc, slice(0, None, 2))  # the first critic of every seed
+        q1, saved = Q.forward(q1p, critic_input(b.obs, a.detach(), 1))
+        dx = Q.backward(q1p, saved, torch.full_like(q1, -1.0 / B), None, need_input_grad=True)
+        a.backward(dx[..., self.obs_dim:])  # into the actor's flat gradient
         self.actor_opt.step()
-        self.last["actor_loss"] = actor_loss.detach()
+        self.last["actor_loss"] = -q1.mean(dim=(1, 2))
         # --- targets ---
-        with torch.no_grad():
-            polyak_update(self.actor_target_params, self.actor_params, cfg.tau)
-            polyak_update(self.critic_target_params, self.critic_params, cfg.tau)
-
-    # --- checkpoints ---------------------------------------------------------------
-    def state_dict(self) -> dict:
-        return {"actor": self.actor.state_dict(), "actor_target": self.actor_target.state_dict(),
-                "critic": self.critic.state_dict(), "critic_target": self.critic_target.state_dict(),
-                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-                "updates": self.updates}
-
-    def load_state_dict(self, d: dict) -> None:
-        for k in ("actor", "actor_target", "critic", "critic_target", "actor_opt", "critic_opt"):
-            getattr(self, k).load_state_dict(d[k])
-        self.updates = int(d["updates"])
+        polyak_update(self.actor_target, self.actor.flat, cfg.tau)
+        polyak_update(self.critic_target, self.critic.flat, cfg.tau)

@@ -1,0 +1,126 @@
+"""The fast TD3/SAC updates equal the plain reference updates, parameter by parameter.
+
+Same initial weights, same batches, same torch.Generator state: after the updates every
+parameter (actors, critics, their targets, log_alpha) agrees to 1e-5. The seed-batched agent
+(K = 2) is checked against two single-seed agents the same way.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from training.buffer import Batch
+from training.config import TrainConfig
+from training.loop import actor_spec, make_agent
+from training.reference import ReferenceSAC, ReferenceTD3
+
+OBS, ACT = 17, 6
+LOW, HIGH = -np.ones(ACT, np.float32), np.ones(ACT, np.float32) * 2  # offset != 0, scale != 1
+TOL = 1e-5
+
+
+def batches(n: int, K: int = 1, B: int = 100, seed: int = 0) -> list[Batch]:
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for _ in range(n):
+        nd = (torch.rand(K, B, 1, generator=g) > 0.1).float()
+        act = torch.rand(K, B, ACT, generator=g) * 3 - 1
+        out.append(Batch(torch.randn(K, B, OBS, generator=g), act, torch.randn(K, B, 1, generator=g),
+                         torch.randn(K, B, OBS, generator=g), nd))
+    return out
+
+
+def config(algo: str, actor: str) -> TrainConfig:
+    return TrainConfig(algo=algo, actor=actor, hidden=64, kappa=0.5, critic_hidden=64, init_alpha=0.5).resolved()
+
+
+def fast_agent(cfg, seed: int = 0, K: int = 1):
+    torch.manual_seed(seed)
+    gens = [torch.Generator().manual_seed(seed + 100 + k) for k in range(K)]
+    return make_agent(cfg, actor_spec(cfg, OBS, ACT), LOW, HIGH, gens, [seed + k for k in range(K)])
+
+
+def close(a: torch.Tensor, b: torch.Tensor, what: str) -> None:
+    err = (a - b).abs().max().item()
+    assert err < TOL, f"{what}: max abs difference {err:.2e}"
+
+
+def compare_critics(fast, k, q1, q2, target: bool) -> None:
+    p = fast.critic_target.p if target else fast.critic.flat.p
+    for j, ref in enumerate((q1, q2)):
+        lin = [m for m in ref if isinstance(m, torch.nn.Linear)]
+        for n, ((w, b), m) in enumerate(zip(fast.critic.member_linear_layers(2 * k + j, p), lin, strict=True)):
+            close(w, m.weight, f"critic{j + 1}{' target' if target else ''} layer {n} weight")
+            close(b, m.bias, f"critic{j + 1}{' target' if target else ''} layer {n} bias")
+
+
+def compare_actor(sd: dict, module, what: str) -> None:
+    for name, v in module.state_dict().items():
+        close(sd[name], v, f"{what} {name}")
+
+
+def seed_batch(b: Batch, k: int) -> Batch:
+    return Batch(*(t[k] for t in b))
+
+
+@pytest.mark.parametrize("actor", ["qmlp", "mlp", "lqmlp"])
+def test_td3_fast_equals_reference(actor):
+    cfg = config("td3", actor)
+    fast = fast_agent(cfg)
+    ref = ReferenceTD3(cfg, fast, torch.Generator().manual_seed(100))
+    for b in batches(4):  # policy_delay 2: two actor updates, target updates, Adam bias correction at steps 1, 2
+        fast.update(b)
+        ref.update(seed_batch(b, 0))
+    compare_actor(fast.actor_state_dict(0), ref.actor, "actor")
+    compare_actor(fast.actor.member_state_dict(0, fast.actor_target.p), ref.actor_target, "actor target")
+    compare_critics(fast, 0, ref.q1, ref.q2, target=False)
+    compare_critics(fast, 0, ref.q1_target, ref.q2_target, target=True)
+
+
+@pytest.mark.parametrize("actor", ["qmlp", "mlp", "lqmlp"])
+def test_sac_fast_equals_reference(actor):
+    cfg = config("sac", actor)
+    fast = fast_agent(cfg)
+    ref = ReferenceSAC(cfg, fast, torch.Generator().manual_seed(100))
+    for b in batches(3):
+        fast.update(b)
+        ref.update(seed_batch(b, 0))
+    compare_actor(fast.actor_state_dict(0), ref.actor, "actor")
+    compare_critics(fast, 0, ref.q1, ref.q2, target=False)
+    compare_critics(fast, 0, ref.q1_target, ref.q2_target, target=True)
+    close(fast.log_alpha, ref.log_alpha.detach(), "log_alpha")
+
+
+def test_the_check_can_fail():
+    """A reference that differs (actor lr 1e-3 for 3e-4) is caught: the comparison is not vacuous."""
+    cfg = config("td3", "qmlp")
+    fast = fast_agent(cfg)
+    ref = ReferenceTD3(TrainConfig(**{**cfg.__dict__, "actor_lr": 1e-3}), fast, torch.Generator().manual_seed(100))
+    for b in batches(2):
+        fast.update(b)
+        ref.update(seed_batch(b, 0))
+    with pytest.raises(AssertionError):
+        compare_actor(fast.actor_state_dict(0), ref.actor, "actor")
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_seed_batched_equals_single_seeds(algo):
+    """Seed k of a K = 2 agent evolves as a K = 1 agent with that seed, generator and batches."""
+    cfg = config(algo, "qmlp")
+    both = fast_agent(cfg, seed=3, K=2)
+    singles = []
+    for k in range(2):
+        torch.manual_seed(3 + k)
+        singles.append(make_agent(cfg, actor_spec(cfg, OBS, ACT), LOW, HIGH,
+                                  [torch.Generator().manual_seed(103 + k)], [3 + k]))
+    for b in batches(4, K=2):
+        both.update(b)
+        for k, s in enumerate(singles):
+            s.update(Batch(*(t[k : k + 1] for t in b)))
+    for k, s in enumerate(singles):
+        got, want = both.state_dict(k), s.state_dict()
+        for net in ("actor", "critic", "critic_target"):
+            for name in want[net]:
+                close(got[net][name], want[net][name], f"seed {k} {net} {name}")

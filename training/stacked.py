@@ -1,0 +1,215 @@
+"""The actor family for training: K seeds' actors as one stacked network (K = 1 for a single run).
+
+The same functions as `policies.networks.Actor` (which stays what a policy file holds and
+what inference runs), laid out for speed:
+
+    u = x @ [l1 | A | B | L]          one matmul for every map that reads the observation
+    z = relu(l2(relu(u_l1 + b1)))     the MLP trunk
+    pre = z @ W_heads + b_heads       every head (TD3: mu; SAC: mu and log_std) in one matmul
+        + (u_A * u_B) @ W_W + b_W     quadratic branch, q = (A x) * (B x)
+        + u_L + b_L                   linear branch
+
+Each original parameter keeps its own entries (the biases of the MLP head, of W and of L stay
+separate parameters, as in the Actor), so Adam sees the same parameters and the update is
+the same mathematics; a test checks it against the plain Actor. Weights are stored (K, in, out)
+in one FlatParams; `member_state_dict(k)` gives seed k's weights in the Actor's layout.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from policies.arch import ActorSpec, has_linear, has_quadratic
+from policies.networks import LOG_STD_MAX, LOG_STD_MIN
+
+from .critics import FlatParams
+
+
+class StackedActor:
+    def __init__(self, spec: ActorSpec, K: int, action_low, action_high) -> None:
+        self.spec, self.K = spec, K
+        N, n_h, act, n_f = spec.obs_dim, spec.hidden, spec.act_dim, spec.n_f
+        self.heads = spec.heads
+        H = len(self.heads) * act
+        self.quad, self.lin = has_quadratic(spec.kind), has_linear(spec.kind)
+        # columns of the fused input matmul: l1, then A and B, then L's heads
+        self.c_a = n_h
+        self.c_b = n_h + n_f if self.quad else n_h
+        self.c_l = n_h + 2 * n_f if self.quad else n_h
+        c_in = self.c_l + (H if self.lin else 0)
+        shapes = {"Win": (K, N, c_in), "b1": (K, 1, n_h), "W2": (K, n_h, n_h), "b2": (K, 1, n_h),
+                  "Wh": (K, n_h, H), "bh": (K, 1, H)}
+        if self.quad:
+            shapes |= {"Ww": (K, n_f, H), "bw": (K, 1, H)}
+        if self.lin:
+            shapes["bL"] = (K, 1, H)
+        self.flat = FlatParams(shapes)
+        low = torch.as_tensor(np.asarray(action_low, np.float32)).reshape(act)
+        high = torch.as_tensor(np.asarray(action_high, np.float32)).reshape(act)
+        self.scale, self.offset = (high - low) / 2, (high + low) / 2
+        self.low, self.high = low, high
+        # (Actor state_dict key, packed name, first column, last column, is a weight) for every parameter
+        self.layout: list[tuple[str, str, int, int, bool]] = [
+            ("l1.weight", "Win", 0, n_h, True), ("l1.bias", "b1", 0, n_h, False),
+            ("l2.weight", "W2", 0, n_h, True), ("l2.bias", "b2", 0, n_h, False)]
+        for i, h in enumerate(self.heads):
+            self.layout += [(f"mlp_heads.{h}.weight", "Wh", i * act, (i + 1) * act, True),
+                            (f"mlp_heads.{h}.bias", "bh", i * act, (i + 1) * act, False)]
+        if self.quad:
+            self.layout += [("A.weight", "Win", self.c_a, self.c_b, True), ("B.weight", "Win", self.c_b, self.c_l, True)]
+            for i, h in enumerate(self.heads):
+                self.layout += [(f"W.{h}.weight", "Ww", i * act, (i + 1) * act, True),
+                                (f"W.{h}.bias", "bw", i * act, (i + 1) * act, False)]
+        if self.lin:
+            for i, h in enumerate(self.heads):
+                self.layout += [(f"L.{h}.weight", "Win", self.c_l + i * act, self.c_l + (i + 1) * act, True),
+                                (f"L.{h}.bias", "bL", i * act, (i + 1) * act, False)]
+        self._np = {k: v.numpy() for k, v in self.flat.p.items()}  # views for acting in numpy
+
+    # --- layout conversions -----------------------------------------------------------------
+    def set_member(self, k: int, state: dict[str, Tensor]) -> None:
+        """Seed k's weights from an Actor state_dict (weights (out, in))."""
+        p = self.flat.p
+        with torch.no_grad():
+            for key, name, c0, c1, is_w in self.layout:
+                v = torch.as_tensor(state[key])
+                if is_w:
+                    p[name][k, :, c0:c1].copy_(v.T)
+                else:
+                    p[name][k, 0, c0:c1].copy_(v)
+
+    def member_state_dict(self, k: int, p: dict[str, Tensor] | None = None) -> dict[str, Tensor]:
+        """Seed k's weights in the Actor's state_dict layout (copies), scale and offset included."""
+        p = self.flat.p if p is None else p
+        out = {}
+        for key, name, c0, c1, is_w in self.layout:
+            out[key] = (p[name][k, :, c0:c1].T if is_w else p[name][k, 0, c0:c1]).detach().clone()
+        out["action_scale"], out["action_offset"] = self.scale.clone(), self.offset.clone()
+        return out
+
+    # --- forward (torch; autograd flows through `p` if its tensors require grad) -------------
+    def pre_tanh(self, p: dict[str, Tensor], x: Tensor) -> Tensor:
+        """Every head's value before tanh, heads side by side: (K, B, heads * act_dim)."""
+        u = torch.bmm(x, p["Win"])
+        z = torch.relu(u[..., : self.c_a] + p["b1"])
+        z = torch.relu(torch.baddbmm(p["b2"], z, p["W2"]))
+        pre = torch.baddbmm(p["bh"], z, p["Wh"])
+        if self.quad:
+            q = u[..., self.c_a : self.c_b] * u[..., self.c_b : self.c_l]
+            pre = torch.baddbmm(pre, q, p["Ww"]) + p["bw"]
+        if self.lin:
+            pre = pre + u[..., self.c_l :] + p["bL"]
+        return pre
+
+    def forward(self, p: dict[str, Tensor], x: Tensor) -> Tensor:
+        """The deterministic action scale * tanh(mu) + offset: (K, B, act_dim)."""
+        return self.scale * torch.tanh(self.pre_tanh(p, x)) + self.offset
+
+    def sample(self, p: dict[str, Tensor], x: Tensor, eps: Tensor) -> tuple[Tensor, Tensor]:
+        """SAC's reparameterised sample (as Actor.sample): (action (K, B, act), log_prob (K, B, 1))."""
+        act = self.spec.act_dim
+        pre = self.pre_tanh(p, x)
+        mean, log_std = pre[..., :act], pre[..., act:].clamp(LOG_STD_MIN, LOG_STD_MAX)
+        y = torch.tanh(mean + log_std.exp() * eps)
+        log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1, keepdim=True)
+        log_prob = log_prob - torch.log(self.scale * (1 - y.pow(2)) + 1e-6).sum(-1, keepdim=True)
+        return self.scale * y + self.offset, log_prob
+
+    # --- acting: numpy on views of the same weights (no torch dispatch per env step) ---------
+    def pre_tanh_np(self, x: np.ndarray) -> np.ndarray:
+        """pre_tanh for one observation per seed, x (K, N) -> (K, heads * act)."""
+        p = self._np
+        u = np.matmul(x[:, None, :], p["Win"])
+        z = np.maximum(u[..., : self.c_a] + p["b1"], 0)
+        z = np.maximum(np.matmul(z, p["W2"]) + p["b2"], 0)
+        pre = np.matmul(z, p["Wh"]) + p["bh"]
+        if self.quad:
+            pre += np.matmul(u[..., self.c_a : self.c_b] * u[..., self.c_b : self.c_l], p["Ww"]) + p["bw"]
+        if self.lin:
+            pre += u[..., self.c_l :] + p["bL"]
+        return pre[:, 0]
+
+
+class StackedAgent:
+    """What TD3 and SAC share: K seeds' networks built seed by seed, acting, checkpoint state.
+
+    Seed k's networks are drawn after torch.manual_seed(seeds[k]) in the order actor, critic 1,
+    critic 2: a seed's initial weights are those of a single run with that seed. Subclasses set
+    `nets` (name -> FlatParams) and `opts` (name -> (Adam, FlatParams)) for the checkpoint state.
+    """
+
+    critic_init = "torch"
+
+    def __init__(self, cfg, spec: ActorSpec, low, high, generators: list[torch.Generator],
+                 seeds: list[int] | None) -> None:
+        from policies.networks import make_actor
+
+        from .critics import Adam, StackedCritics, critic_init
+
+        self.cfg, self.spec, self.gens = cfg, spec, list(generators)
+        self.K = K = len(self.gens)
+        self.actor = StackedActor(spec, K, low, high)
+        self.critic = StackedCritics(spec.obs_dim, spec.act_dim, cfg.critic_hidden, 2 * K)
+        for k in range(K):
+            if seeds is not None:
+                torch.manual_seed(seeds[k])
+            self.actor.set_member(k, make_actor(spec, low, high, cfg.init).state_dict())
+            for j in range(2):
+                self.critic.set_member(2 * k + j, critic_init(spec.obs_dim, spec.act_dim, cfg.critic_hidden,
+                                                              self.critic_init))
+        self.critic_target = self.critic.flat.clone()
+        self.actor_leaves = self.actor.flat.leaves()
+        self.actor_opt = Adam(self.actor.flat, cfg.actor_lr)
+        self.critic_opt = Adam(self.critic.flat, cfg.critic_lr)
+        self.obs_dim, self.act_dim = spec.obs_dim, spec.act_dim
+        self.updates = 0
+        self.last: dict[str, Tensor] = {}
+
+    def randn(self, B: int) -> Tensor:
+        """(K, B, act_dim) standard normal draws, seed k's from seed k's generator."""
+        if self.K == 1:
+            return torch.randn((B, self.act_dim), generator=self.gens[0]).unsqueeze_(0)
+        return torch.stack([torch.randn((B, self.act_dim), generator=g) for g in self.gens])
+
+    def actor_state_dict(self, k: int = 0) -> dict[str, Tensor]:
+        """Seed k's actor in policies.networks.Actor's layout (for policy files and NumpyActor)."""
+        return self.actor.member_state_dict(k)
+
+    # --- checkpoints: the whole stack (k None) or seed k alone, in the layout of a K = 1 agent ---
+    def state_dict(self, k: int | None = None) -> dict:
+        def part(flat, t=None):
+            views = flat.p if t is None else flat.views_of(t)
+            sl = slice(None) if k is None else slice(k * flat.per_seed, (k + 1) * flat.per_seed)
+            return {n: v[sl].clone() for n, v in views.items()}
+
+        d = {"format": 2, "updates": self.updates}
+        for name, flat in self.nets.items():
+            d[name] = part(flat)
+        for name, (opt, flat) in self.opts.items():
+            d[name] = {"step": opt.step_t.clone(), "exp_avg": part(flat, opt.exp_avg),
+                       "exp_avg_sq": part(flat, opt.exp_avg_sq)}
+        return d
+
+    def load_state_dict(self, d: dict, k: int | None = None) -> None:
+        if d.get("format") != 2:
+            raise ValueError("this checkpoint was written by an older qmlp (torch.nn critics); "
+                             "it cannot be resumed by this version: start the run afresh")
+
+        def put(flat, src, t=None):
+            views = flat.p if t is None else flat.views_of(t)
+            sl = slice(None) if k is None else slice(k * flat.per_seed, (k + 1) * flat.per_seed)
+            with torch.no_grad():
+                for n, v in views.items():
+                    v[sl].copy_(src[n])
+
+        for name, flat in self.nets.items():
+            put(flat, d[name])
+        for name, (opt, flat) in self.opts.items():
+            opt.step_t.copy_(d[name]["step"])
+            put(flat, d[name]["exp_avg"], opt.exp_avg)
+            put(flat, d[name]["exp_avg_sq"], opt.exp_avg_sq)
+        self.updates = int(d["updates"])
