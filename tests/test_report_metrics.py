@@ -146,7 +146,7 @@ def test_report_tables_known_answer(tmp_path):
     assert "| Hopper-v5 | TD3 | Q-MLP | 150.00 (50k) | 50.00 (50k) | 200.00% | 2 / 2 |" in md
     assert "| Hopper-v5 | TD3 | Q-MLP | 50.00 | 20k | 50k | 60.00% |" in md
     assert "| Hopper-v5 | SAC | Q-MLP | 40.00 | 50k | 40k | -20.00% |" in md
-    assert "**mean of 2** | all | Q-MLP |" in md  # the average over both algorithms: (60 - 20) / 2
+    assert "**mean over 2 rows** | all | Q-MLP |" in md  # the average over both algorithms: (60 - 20) / 2
     assert "**20.00%**" in md
 
 

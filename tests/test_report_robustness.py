@@ -40,7 +40,7 @@ def test_gain_is_per_env_seed_means_then_mean_over_envs():
     means = seed_means(evals, "action")
     assert means[("A", "td3", "qmlp", 0.0)] == (120.0, 20.0, 2)
     md = to_markdown(evals, 10)
-    assert "| **mean of 2 envs** | **35.00%** | **0.00%** |" in md
+    assert "| **mean over 2 envs** | **35.00%** | **0.00%** |" in md
     assert "| B | 50.00% | n/a |" in md
 
 

@@ -144,9 +144,9 @@ def _average_rows(rows: list[Comparison], value, empty_before: int, empty_after:
         algos = list(dict.fromkeys(r.algo for r in mine))
         for algo in algos:
             vals = [value(r) for r in mine if r.algo == algo]
-            out.append(row(f"mean of {len(vals)} envs", algo.upper(), actor, mean_or_none(vals)))
+            out.append(row(f"mean over {envs_label(len(vals))}", algo.upper(), actor, mean_or_none(vals)))
         if len(algos) > 1:
-            out.append(row(f"mean of {len(mine)}", "all", actor, mean_or_none([value(r) for r in mine])))
+            out.append(row(f"mean over {len(mine)} rows", "all", actor, mean_or_none([value(r) for r in mine])))
     return out
 
 
@@ -202,6 +202,10 @@ def plot_curves(curves: dict[GroupKey, SeedCurve], out_dir: Path, k: int = 8) ->
 
 
 # --- formatting ------------------------------------------------------------------------
+def envs_label(n: int) -> str:
+    return f"{n} env" + ("s" if n != 1 else "")
+
+
 def fmt_pct(v: float | None) -> str:
     return "n/a" if v is None else f"{100 * v:.2f}%"
 

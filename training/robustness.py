@@ -23,7 +23,7 @@ import numpy as np
 from sim_bridge.noise import PAPER_ACTION_NOISE, PAPER_OBS_NOISE
 
 from .metrics import mean_or_none, relative_gain
-from .report import ACTOR_LABEL, ACTOR_ORDER, BASELINE, fmt_pct
+from .report import ACTOR_LABEL, ACTOR_ORDER, BASELINE, envs_label, fmt_pct
 from .runs import Run, RunDirError
 
 NOISE_LEVELS = {"action": (0.0, *PAPER_ACTION_NOISE), "obs": (0.0, *PAPER_OBS_NOISE)}
@@ -151,7 +151,7 @@ def gain_table(row: GainRow, kind: str) -> str:
     out = [head, "|---|" + "---:|" * len(row.levels)]
     for env, gains in row.per_env.items():
         out.append(f"| {env} | " + " | ".join(fmt_pct(g) for g in gains) + " |")
-    out.append(f"| **mean of {len(row.per_env)} envs** | " + " | ".join(f"**{fmt_pct(g)}**" for g in row.mean) + " |")
+    out.append(f"| **mean over {envs_label(len(row.per_env))}** | " + " | ".join(f"**{fmt_pct(g)}**" for g in row.mean) + " |")
     return "\n".join(out)
 
 
