@@ -13,7 +13,7 @@ from .errors import CLIError
 
 def register(sub) -> None:
     p = sub.add_parser("sweep", help="train envs x algos x actors x seeds, locally or on Ray", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=config_keys_help())
     p.add_argument("config", metavar="CONFIG", help="YAML sweep config (keys: out, envs, algos, actors, seeds, "
                    "steps, preset, train)")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
@@ -24,6 +24,24 @@ def register(sub) -> None:
     p.add_argument("--out", metavar="DIR", help="folder of the run directories (default: the config's out)")
     p.add_argument("--dry-run", action="store_true", help="print each run's status and command, run nothing")
     p.set_defaults(func=run)
+
+
+def config_keys_help() -> str:
+    """The YAML keys, from SweepConfig's field docstrings (one definition of what each key means)."""
+    import dataclasses
+
+    from training.sweep import SweepConfig
+
+    from .dataclass_args import field_docs
+
+    docs = field_docs(SweepConfig)
+    lines = ["CONFIG keys (YAML):"]
+    for f in dataclasses.fields(SweepConfig):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if isinstance(default, tuple):
+            default = list(default)
+        lines.append(f"  {f.name:<8} {docs.get(f.name, '')} (default: {default})")
+    return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
