@@ -102,3 +102,14 @@ def test_same_seed_same_progress(tmp_path, reference):
     other = tmp_path / "other-seed"
     train(TrainConfig(**{**CFG, "seed": 4, "steps": 400}), other, progress_bar=False, log=lambda *a, **k: None)
     assert table(other)[1:] != reference[1:5]
+
+
+def test_sac_stopped_at_a_checkpoint_and_continued_matches_uninterrupted(tmp_path):
+    """SAC samples its actions from the torch generator, which the checkpoint must carry too."""
+    cfg = {**CFG, "algo": "sac", "steps": 800}
+    quiet = dict(progress_bar=False, log=lambda *a, **k: None)
+    train(TrainConfig(**cfg), tmp_path / "whole", **quiet)
+    train(TrainConfig(**{**cfg, "steps": 400}), tmp_path / "split", **quiet)  # ends at an episode end
+    train(TrainConfig(**cfg), tmp_path / "split", **quiet)  # resumes from its last checkpoint
+    assert [int(r[0]) for r in table(tmp_path / "split")] == list(range(0, 801, 100))
+    assert table(tmp_path / "split") == table(tmp_path / "whole")
