@@ -43,8 +43,8 @@ class ReplayBuffer:
         self._offsets = torch.arange(self.K).mul_(self.capacity).unsqueeze_(1)
         self.total = 0
         """transitions ever added (the log's length)"""
-        self.saved = 0
-        """transitions already written by save_new"""
+        self.saved = [0] * self.K
+        """per seed: transitions already written by save_new"""
 
     def __len__(self) -> int:
         return min(self.total, self.capacity)
@@ -70,17 +70,10 @@ class ReplayBuffer:
         return Batch(*(self.t[k].index_select(0, idx).view(self.K, batch_size, -1) for k in self.FIELDS))
 
     # --- checkpoints ----------------------------------------------------------------
-    def save_new(self, folders: Path | list[Path]) -> None:
-        """Write transitions [saved, total) as segments, seed k's into folders[k]; drop segments older than the capacity."""
-        folders = [folders] if isinstance(folders, Path) else list(folders)
-        assert len(folders) == self.K
-        for k, folder in enumerate(folders):
-            self._save_seed(k, Path(folder))
-        self.saved = self.total
-
-    def _save_seed(self, k: int, folder: Path) -> None:
+    def save_new(self, folder: Path, k: int = 0) -> None:
+        """Write seed k's transitions [saved, total) as segments in `folder`; drop segments older than the capacity."""
         folder.mkdir(parents=True, exist_ok=True)
-        start = max(self.saved, self.total - self.capacity)
+        start = max(self.saved[k], self.total - self.capacity)
         while start < self.total:
             end = min(self.total, (start // self.capacity + 1) * self.capacity)  # no wrap inside a segment
             a, b = start % self.capacity, (end - 1) % self.capacity + 1
@@ -91,6 +84,7 @@ class ReplayBuffer:
                 os.fsync(f.fileno())
             os.replace(tmp, folder / f"seg-{start:012d}-{end:012d}.npz")
             start = end
+        self.saved[k] = self.total
         for seg in folder.glob("seg-*.npz"):
             _, _, e = seg.stem.split("-")
             if int(e) <= self.total - self.capacity:
@@ -99,10 +93,12 @@ class ReplayBuffer:
     def load(self, folders: Path | list[Path], total: int) -> None:
         """Restore the buffer as it was when `total` transitions had been added (seed k's from folders[k])."""
         folders = [folders] if isinstance(folders, Path) else list(folders)
-        assert len(folders) == self.K
+        if len(folders) != self.K:
+            raise ValueError(f"{len(folders)} replay folders for a buffer of {self.K} seeds")
         for k, folder in enumerate(folders):
             self._load_seed(k, Path(folder), total)
-        self.total = self.saved = total
+        self.total = total
+        self.saved = [total] * self.K
 
     def _load_seed(self, kk: int, folder: Path, total: int) -> None:
         lo = max(0, total - self.capacity)

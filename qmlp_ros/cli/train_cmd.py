@@ -16,9 +16,12 @@ def register(sub) -> None:
 
     p = sub.add_parser("train", help="train an actor with TD3 or SAC", description=__doc__,
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--out", help="run directory (default runs/<env>-<algo>-<actor>-s<seed>)")
+    p.add_argument("--out", help="run directory (default runs/<env>-<algo>-<actor>-s<seed>); with --seeds, "
+                   "the parent of the seeds' run directories (default runs), or a pattern with {seed}")
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint "
-                   "(its config.json is used; --steps may raise the budget)")
+                   "(its config.json is used; --steps may raise the budget); with --seeds, DIR is what --out was")
+    p.add_argument("--seeds", metavar="LIST", help="train these seeds together in one process with stacked "
+                   "networks, e.g. 0-4 or 0,2,7 (each seed's run directory as if run alone; replaces --seed)")
     p.add_argument("--preset", choices=("paper",), help="fill --hidden/--kappa/--init from the paper's Table V")
     add_dataclass_args(p, TrainConfig)
     p.set_defaults(func=run)
@@ -44,10 +47,57 @@ def resolve_config(args: argparse.Namespace):
         raise CLIError(str(e)) from None
 
 
+def run_seeds(args: argparse.Namespace) -> int:
+    from sim_bridge.envs import EnvError
+    from training.batched import parse_seeds, seed_dirs, train_seeds
+    from training.config import TrainConfig
+
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    if args.resume:
+        cfg_files = [d / "config.json" for d in seed_dirs(args.resume, seeds, TrainConfig())]
+        # the default layout names the dirs by env/algo/actor: find them from what is on disk
+        if not cfg_files[0].is_file() and "{seed}" not in args.resume:
+            found = sorted(Path(args.resume).glob(f"*-s{seeds[0]}/config.json"))
+            if len(found) != 1:
+                raise CLIError(f"{args.resume} holds no single run directory of seed {seeds[0]} "
+                               f"(found {len(found)}); give --resume the --out of the batched run")
+            base = json.loads(found[0].read_text())
+            cfg_files = [d / "config.json" for d in seed_dirs(args.resume, seeds, TrainConfig(**base))]
+        missing = [str(f.parent) for f in cfg_files if not f.is_file()]
+        if missing:
+            raise CLIError(f"not run directories (no config.json): {', '.join(missing)}")
+        cfg = TrainConfig(**json.loads(cfg_files[0].read_text()))
+        if args.steps:
+            cfg = dataclasses.replace(cfg, steps=args.steps)
+        run_dirs = [f.parent for f in cfg_files]
+    else:
+        cfg = resolve_config(args)
+        run_dirs = seed_dirs(args.out or "runs", seeds, cfg)
+        busy = [str(d) for d in run_dirs if (d / "checkpoint" / "latest.json").exists()]
+        if busy:
+            raise CLIError(f"{', '.join(busy)} already hold runs; continue with --seeds {args.seeds} "
+                           f"--resume {args.out or 'runs'}, or choose another --out")
+    try:
+        results = train_seeds(cfg, seeds, run_dirs)
+    except EnvError as e:
+        raise CLIError(str(e)) from None
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    for r in results:
+        print(f"done: seed {r['seed']}, {r['steps']:,} steps, best eval return {r['best_return']:.1f}; "
+              f"actors in {r['run_dir']}/best.safetensors and last.safetensors")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from training.config import TrainConfig
     from training.loop import train
 
+    if args.seeds:
+        return run_seeds(args)
     if args.resume:
         run_dir = Path(args.resume)
         cfg_file = run_dir / "config.json"
