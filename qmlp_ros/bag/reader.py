@@ -114,6 +114,11 @@ def read_summary(bag: Path | str) -> BagSummary:
     profile = library = ""
     for f in files:
         with open(f, "rb") as s:
+            s.seek(-8, 2) if f.stat().st_size >= 8 else None
+            if s.read(8) != b"\x89MCAP0\r\n":
+                raise BagError(f"{f}: the file has no summary and no footer (was its recorder killed?); "
+                               f"run `qmlp bag recover {bag}` to rebuild it from what is readable")
+            s.seek(0)
             try:
                 reader = make_reader(s)
                 header = reader.get_header()
