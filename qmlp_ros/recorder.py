@@ -18,9 +18,11 @@ Recording guarantees:
 - **Nothing lost at lockstep rates.** The standalone process does not use an rclpy executor:
   it waits on all subscriptions in one wait set and, when woken, takes every queued message
   of every topic (`take_message`, C) before waiting again; per message the Python work is a
-  dict lookup and `mcap` appending a record. Measured with 6 topics on 2 shared cores:
-  see the report of issue 6 / tests/test_recorder.py. The rclpy SingleThreadedExecutor lost
-  messages at 5,000 steps/s (30,000 msg/s) where this loop lost none.
+  dict lookup and `mcap` appending a record. Measured on 2 cores at load 4-6, 5 topics per
+  step: no loss at 1,000, 2,000 and 3,000 steps/s (15,000 msg/s) when the publishers keep
+  1,000 messages of history; with the contract's depth 100 a descheduled recorder lost up
+  to 9 % (the writers had already dropped what DDS would have repaired). The rclpy
+  SingleThreadedExecutor lost half the messages at 30,000 msg/s where this loop lost none.
 - **A SIGKILL loses at most `flush_period` (0.5 s).** The chunk in progress is closed and
   written to the OS at least that often; `qmlp bag recover` rebuilds the summary after a kill.
 - **SIGINT and SIGTERM finish the bag.** Queued messages are drained, then the summary,
