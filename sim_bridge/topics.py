@@ -64,7 +64,8 @@ QOS_DOC = {
     "loop": "reliable, volatile, keep last 1000: the control loop. A reliable writer can resend only what it "
             "still holds: 1000 samples ride out ~1 s of a descheduled reader at lockstep rates (100 lost "
             "messages on a loaded 2-core machine at 1,000 steps/s; 1000 lost none at 3,000)",
-    "clock": "reliable, volatile, keep last 10 (rclpy's time source subscribes best-effort; both match)",
+    "clock": "reliable, volatile, keep last 1000, as loop: it is recorded at the step rate (rclpy's time "
+             "source subscribes best-effort, which matches a reliable writer)",
     "latched": "reliable, transient local, keep last 1: late joiners (the recorder) get the current value",
     "events": "reliable, transient local, keep last 100: episode boundaries, none lost to a late recorder",
 }
@@ -91,7 +92,7 @@ def qos(kind: str):
     """The rclpy QoSProfile for a QOS key."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    depth = {"loop": 1000, "clock": 10, "latched": 1, "events": 100}[kind]
+    depth = {"loop": 1000, "clock": 1000, "latched": 1, "events": 100}[kind]
     durability = DurabilityPolicy.TRANSIENT_LOCAL if kind in ("latched", "events") else DurabilityPolicy.VOLATILE
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
                       durability=durability)
