@@ -1,0 +1,658 @@
+"""`qmlp bridge`: a MuJoCo (or any continuous-action Gymnasium) env that behaves like a robot on ROS 2.
+
+The node wraps a `SimCore` (sim_bridge/core.py: env, seeded reset, action rule, noise,
+latency, dynamics perturbations) and speaks the interface of `sim_bridge/topics.py`.
+
+Usage:
+    qmlp bridge --env HalfCheetah-v5 --ros-args -p mode:=lockstep -p seed:=0 -p episodes:=5
+
+## Topics (QoS keys from sim_bridge/topics.py)
+| name                 | type                     | QoS     | rate                      | content |
+|----------------------|--------------------------|---------|---------------------------|---------|
+| /clock               | rosgraph_msgs/Clock      | clock   | every step and reset      | sim time: +dt per env step and per reset, never backwards |
+| /joint_states        | sensor_msgs/JointState   | loop    | every step and reset      | MuJoCo hinge/slide joints (sim_bridge/joints.py) |
+| /qmlp/observation    | sensor_msgs/JointState   | loop    | every step and reset      | position = the env's observation (after noise, latency); header.stamp = its id |
+| /qmlp/action (sub)   | sensor_msgs/JointState   | loop    | one per observation       | effort = action; header.stamp = stamp of the observation it answers |
+| /qmlp/step           | sensor_msgs/JointState   | loop    | every step                | name = STEP_FIELDS, position = their values, effort = applied action |
+| /qmlp/episode        | std_msgs/String          | events  | episode start and end     | JSON, below |
+| /qmlp/perturbations  | std_msgs/String          | latched | start and every change    | JSON: all perturbation settings and this episode's dynamics draw |
+| /qmlp/bridge_status  | std_msgs/String          | latched | 1 Hz, on pause, at exit   | JSON counters, below |
+
+Every message of one step carries the same stamp: the sim time after the step, which is
+also the stamp (= id) of the next observation. A reset ticks the clock too, so the first
+observation of an episode has a stamp of its own. The terminal observation of an episode
+is published (for complete recordings) but no action is waited for; answers to it are
+ignored without being counted.
+
+`/qmlp/step` values: reward, terminated (0/1), truncated (0/1), episode (index since the
+node started), step (index within the episode, from 1), action_stamp (seconds; the stamp
+of the observation whose action reached MuJoCo, NaN when it was a safe action that answers
+no observation), flags (topics.FLAG_*: how the applied action was chosen; with action
+latency they describe the action applied, chosen k steps earlier).
+
+`/qmlp/episode` JSON: `{"event": "start", "episode", "seed", "stamp", "dynamics"}` and
+`{"event": "end", "episode", "seed", "stamp", "return", "length", "terminated",
+"truncated", "reason"}` with reason "terminated", "truncated" or "reset" (a reset service
+call cut it; such an episode does not count towards `episodes`).
+
+`/qmlp/bridge_status` JSON: state (running, paused, done, stopped), mode, sim_time, episode,
+steps, episodes (complete), interrupted (cut by reset), rejected, clipped, watchdog, late,
+missing, dropped, stale, overruns, steps_per_s (since the last status), and in realtime
+period_error_ms {n, p50, p90, p99, max} (tick time minus its scheduled time, last 2000 ticks).
+
+## Stepping
+- lockstep: waits at start until /qmlp/observation has a subscriber and /qmlp/action a
+  publisher (so the first observation is not lost to discovery); then publish the observation, wait for the first valid action whose stamp equals
+  it, step. Actions answering any other observation are ignored and counted `stale`.
+  Same seed and same answers: the same episode, whatever the timing.
+- realtime: ticks on an absolute wall schedule (t0 + k x dt x rate_factor, plus jitter);
+  each tick applies the latest valid action received (zero-order hold). A new action that
+  answers an older observation than the latest is `late` (FLAG_LATE); no new action since
+  the last tick is `missing` (the held action is applied, FLAG_LATE). An action older than
+  the one held, or from before the episode, is `stale`. A tick more than one period behind
+  schedule restarts the schedule from now (`overruns`) instead of bursting to catch up.
+- watchdog (both modes): no valid action within watchdog_timeout wall seconds applies the
+  safe action (FLAG_WATCHDOG, counted `watchdog`); lockstep never waits longer. Held
+  after that until a valid action comes.
+- dropped observation (drop_prob): not published; its step applies the held action (the
+  last one applied, or the safe action at an episode's start), FLAG_DROPPED, `dropped`.
+- bad actions, by the rule in core.py: wrong length, NaN or Inf: rejected (counted,
+  logged at most once a second), the bridge keeps waiting; out of bounds: clipped to the
+  bounds, applied, FLAG_CLIPPED, counted. Nothing non-finite reaches MuJoCo.
+
+## Parameters (all changeable at runtime unless marked; a bad value is refused with the reason)
+| name                 | type         | default     | unit / meaning |
+|----------------------|--------------|-------------|----------------|
+| env                  | string       | --env       | Gymnasium env id (read-only) |
+| max_episode_steps    | int          | 0           | time limit, 0 = the env's own (read-only) |
+| mode                 | string       | lockstep    | lockstep or realtime |
+| seed                 | int          | 0           | seed of the next episode; then seed + 1, ... |
+| episodes             | int          | 0           | exit 0 after this many complete episodes, 0 = forever |
+| rate_factor          | double       | 1.0         | realtime: wall s per step = dt x rate_factor |
+| watchdog_timeout     | double       | 0.5         | wall seconds |
+| safe_action          | double[]     | zeros       | within the action bounds |
+| action_noise         | double       | 0.0         | sigma, paper's semantics (noise.py) |
+| obs_noise            | double       | 0.0         | sigma, paper's semantics (noise.py) |
+| obs_latency_steps    | int          | 0           | env steps |
+| action_latency_steps | int          | 0           | env steps |
+| obs_latency_ms       | double       | 0.0         | ms of sim time, added, rounded to steps |
+| action_latency_ms    | double       | 0.0         | ms of sim time, added, rounded to steps |
+| drop_prob            | double       | 0.0         | probability an observation is lost |
+| period_jitter        | double       | 0.0         | realtime: fraction of a period, U(-j, j) |
+| mass_scale           | double[2]    | [1.0, 1.0]  | [lo, hi], drawn per episode at reset |
+| friction_scale       | double[2]    | [1.0, 1.0]  | [lo, hi], drawn per episode at reset |
+| gear_scale           | double[2]    | [1.0, 1.0]  | [lo, hi], drawn per episode at reset |
+| perturb_seed         | int          | 0           | seed of dynamics, drop and jitter draws |
+| pause_step_count     | int          | 1           | steps per /qmlp/step_once |
+Noise sigmas, latency, drop and jitter act from the next step; dynamics ranges and
+perturb_seed from the next reset; mode and rate_factor restart the realtime schedule.
+
+## Services (std_srvs)
+| name            | type    | what |
+|-----------------|---------|------|
+| /qmlp/reset     | Trigger | end the episode now (reason "reset") and start the next, seeded by the `seed` sequence; to reset with seed s: set `seed` to s, then call |
+| /qmlp/pause     | SetBool | data=true pauses stepping (the clock stops), false resumes |
+| /qmlp/step_once | Trigger | while paused: advance `pause_step_count` steps (lockstep: each waits for its action) |
+Plus the standard parameter services (`/sim_bridge/set_parameters`, ...).
+
+## Exit
+0 after `episodes` complete episodes (a launcher can wait on it) or on SIGINT/SIGTERM, with
+a last bridge_status (state done or stopped); 2 with a one-line reason for a bad env or
+parameter at start.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import time
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.duration import Duration
+from rclpy.exceptions import InvalidParameterTypeException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from std_srvs.srv import SetBool, Trigger
+
+from . import topics as T
+from .core import ActionRejected, SimCore, episode_seed
+from .envs import EnvError
+from .joints import joint_reader
+from .params import FIELDS, BridgeConfig, EnvLimits, config_from_values, effective_latency, problems
+from .perturb import Bernoulli, Jitter, mujoco_model
+from .pump import Pump
+from .ros_env import ensure_local_discovery
+
+ROS_ARG_ERRORS = (_rclpy.RCLError, _rclpy.RCLInvalidROSArgsError, _rclpy.UnknownROSArgsError)
+NODE_NAME = "sim_bridge"
+HOUSEKEEPING_S = 0.02
+"""wall seconds between services of the executor (services, parameters) inside the loop"""
+STATUS_PERIOD_S = 1.0
+PERIOD_WINDOW = 2000
+LOG_THROTTLE_S = 1.0
+SETTLE_S = 0.2
+"""lockstep start: wall seconds between seeing the policy's endpoints and the first observation"""
+NO_STAMP = -1
+
+
+class BridgeError(ValueError):
+    """A bad env or parameter at start: the message says what and what to do."""
+
+
+class BridgeCounters:
+    """Counters of the node itself (SimCore counts steps, clipped and rejected)."""
+
+    __slots__ = ("episodes", "interrupted", "watchdog", "late", "missing", "dropped", "stale", "overruns")
+
+    def __init__(self) -> None:
+        for k in self.__slots__:
+            setattr(self, k, 0)
+
+
+def _stamp(msg_stamp, ns: int) -> None:
+    msg_stamp.sec, msg_stamp.nanosec = divmod(ns, 1_000_000_000)
+
+
+class BridgeNode(Node):
+    """The sim bridge; `run(executor)` is its loop (see the module docstring for the manual)."""
+
+    def __init__(self, env_id: str, max_episode_steps: int = 0, **node_kwargs) -> None:
+        super().__init__(NODE_NAME, **node_kwargs)
+        # --- the env: read-only parameters, then the core ---------------------------------
+        try:
+            env_id = self.declare_parameter("env", env_id, ParameterDescriptor(
+                read_only=True, description="Gymnasium env id")).value
+            max_steps = self.declare_parameter("max_episode_steps", int(max_episode_steps), ParameterDescriptor(
+                read_only=True, description="time limit in steps, 0 = the env's own")).value
+        except InvalidParameterTypeException as e:
+            raise BridgeError(f"{e}: env is a string, max_episode_steps an integer") from None
+
+        try:
+            self.core = SimCore(env_id, env_kwargs={"max_episode_steps": max_steps} if max_steps else None)
+        except EnvError as e:
+            raise BridgeError(str(e)) from None
+        info = self.core.info
+        if not info.dt:
+            raise BridgeError(f"env {env_id!r} does not report its dt; the bridge needs it for the sim clock")
+        self.dt_ns = int(round(info.dt * 1e9))
+        self.limits = EnvLimits(info.act_dim, tuple(info.action_low), tuple(info.action_high), info.dt,
+                                mujoco_model(self.core.env) is not None)
+
+        # --- parameters ---------------------------------------------------------------------
+        self.cfg = self._declare_config()
+        bad = problems(self.cfg, self.limits)
+        if bad:
+            raise BridgeError("; ".join(bad))
+        self.drop = Bernoulli()
+        self.jitter = Jitter()
+        self._seed_base, self._seed_index = self.cfg.seed, 0
+        self._apply(self.cfg)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
+
+        # --- entities -----------------------------------------------------------------------
+        # All loop topics are reliable (topics.qos): lockstep must not lose an observation or
+        # an action, and the recorder needs every step. Episode events and perturbations are
+        # transient-local so that a recorder that starts late still gets them.
+        self.pub_clock = self.create_publisher(Clock, T.CLOCK, T.qos("clock"))
+        self.pub_joints = self.create_publisher(JointState, T.JOINT_STATES, T.qos("loop"))
+        self.pub_obs = self.create_publisher(JointState, T.OBSERVATION, T.qos("loop"))
+        self.pub_step = self.create_publisher(JointState, T.STEP, T.qos("loop"))
+        self.pub_episode = self.create_publisher(String, T.EPISODE, T.qos("events"))
+        self.pub_perturb = self.create_publisher(String, T.PERTURBATIONS, T.qos("latched"))
+        self.pub_status = self.create_publisher(String, T.BRIDGE_STATUS, T.qos("latched"))
+        self.sub_action = self.create_subscription(JointState, T.ACTION, self._on_action, T.qos("loop"))
+        self.create_service(Trigger, T.SRV_RESET, self._on_reset)
+        self.create_service(SetBool, T.SRV_PAUSE, self._on_pause)
+        self.create_service(Trigger, T.SRV_STEP, self._on_step_once)
+        self.pump = Pump(self, [self.sub_action])
+
+        # --- preallocated messages ----------------------------------------------------------
+        self.joints = joint_reader(self.core.env)
+        self.msg_obs = JointState()
+        self.msg_step = JointState(name=list(T.STEP_FIELDS))
+        self.msg_joints = JointState(name=list(self.joints.names))
+        self.msg_clock = Clock()
+
+        # --- loop state ---------------------------------------------------------------------
+        self.n = BridgeCounters()
+        self.t_ns = 0  # sim time of the latest message
+        self.episode = -1
+        self.episode_seed = 0
+        self.episode_start_ns = 0
+        self.obs_ns = NO_STAMP  # stamp of the observation the next step answers
+        self.obs_dropped = False
+        self.terminal_ns = NO_STAMP
+        self.answer = None  # lockstep: (action, clipped) answering obs_ns
+        self.latest = None  # realtime: (action, stamp, clipped) of the newest valid action
+        self.latest_new = False
+        self.held = (self.core.safe_action, NO_STAMP)
+        self.last_valid_wall = time.monotonic()
+        self.paused = False
+        self.steps_allowed = 0
+        self.reset_pending = False
+        self.stop_requested = False
+        self.done = False
+        self.executor_ref = None
+        self._schedule = None  # realtime: (t0, period, k)
+        self._next_tick = 0.0
+        self._period_err = np.zeros(PERIOD_WINDOW)
+        self._period_n = 0
+        self._next_housekeeping = 0.0
+        self._next_status = 0.0
+        self._status_steps, self._status_wall = 0, time.monotonic()
+        self._perturb_json = None
+
+    # --- parameters ------------------------------------------------------------------------
+    def _declare_config(self) -> BridgeConfig:
+        from .params import field_docs
+
+        docs = field_docs()
+        safe_default = [float(x) for x in self.core.safe_action]
+        values = {}
+        for name, f in FIELDS.items():
+            default = list(f.default) if isinstance(f.default, tuple) else f.default
+            if name == "safe_action":
+                default = safe_default
+            # dynamic_typing: `-p rate_factor:=1` (an integer) is accepted and converted by
+            # params.convert, which names the expected type when a value does not fit.
+            d = ParameterDescriptor(description=docs.get(name, ""), dynamic_typing=True)
+            values[name] = self.declare_parameter(name, default, d).value
+        try:
+            return config_from_values(values)
+        except ValueError as e:
+            raise BridgeError(str(e)) from None
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        try:
+            cfg = config_from_values({p.name: p.value for p in params}, self.cfg)
+        except ValueError as e:
+            return SetParametersResult(successful=False, reason=str(e))
+        bad = problems(cfg, self.limits)
+        if bad:
+            return SetParametersResult(successful=False, reason="; ".join(bad))
+        return SetParametersResult(successful=True)
+
+    def _on_parameters_set(self, params) -> None:
+        old = self.cfg
+        self.cfg = config_from_values({p.name: p.value for p in params}, old)
+        self._apply(self.cfg, old)
+
+    def _apply(self, cfg: BridgeConfig, old: BridgeConfig | None = None) -> None:
+        core = self.core
+        core.action_noise.sigma = cfg.action_noise
+        core.obs_noise.sigma = cfg.obs_noise
+        obs_k, act_k = effective_latency(cfg, self.limits.dt)
+        core.set_latency(obs_k, act_k)
+        core.set_safe_action(cfg.safe_action or np.clip(np.zeros(self.limits.act_dim), core.low, core.high))
+        core.set_dynamics(cfg.dynamics)
+        core.perturb_seed = cfg.perturb_seed
+        self.drop.p = cfg.drop_prob
+        self.jitter.fraction = cfg.period_jitter
+        if old is None:
+            return
+        if cfg.seed != old.seed:
+            self._seed_base, self._seed_index = cfg.seed, 0
+        if (cfg.mode, cfg.rate_factor) != (old.mode, old.rate_factor):
+            self._schedule = None
+            self.last_valid_wall = time.monotonic()
+        self._publish_perturbations()
+
+    # --- callbacks: actions and services -----------------------------------------------------
+    def _on_action(self, msg: JointState) -> None:
+        st = msg.header.stamp
+        ns = st.sec * 1_000_000_000 + st.nanosec
+        if ns == self.terminal_ns:
+            return  # an answer to a terminal observation: expected, nothing to do
+        lockstep = self.cfg.mode == "lockstep"
+        if lockstep:
+            fresh = ns == self.obs_ns and self.answer is None
+        else:
+            fresh = self.episode_start_ns <= ns <= self.obs_ns and (self.latest is None or ns > self.latest[1])
+        if not fresh:
+            self.n.stale += 1
+            self.get_logger().info(f"stale action (stamp {ns / 1e9:.3f} s; current observation "
+                                   f"{self.obs_ns / 1e9:.3f} s): ignored", throttle_duration_sec=LOG_THROTTLE_S)
+            return
+        try:
+            a, clipped = self.core.validate_action(msg.effort)
+        except ActionRejected as e:
+            hint = " (actions go in JointState.effort)" if len(msg.effort) == 0 else ""
+            self.get_logger().warning(f"rejected action answering {ns / 1e9:.3f} s: {e}{hint}",
+                                      throttle_duration_sec=LOG_THROTTLE_S)
+            return
+        if clipped:
+            self.get_logger().info("action outside the bounds: clipped", throttle_duration_sec=LOG_THROTTLE_S)
+        self.last_valid_wall = time.monotonic()
+        if lockstep:
+            self.answer = (a, clipped)
+        else:
+            self.latest, self.latest_new = (a, ns, clipped), True
+
+    def _on_reset(self, request, response):
+        self.reset_pending = True
+        response.success = True
+        response.message = f"episode {self.episode + 1} starts with seed {self._next_seed()}"
+        return response
+
+    def _on_pause(self, request, response):
+        self.paused = bool(request.data)
+        self.steps_allowed = 0
+        if not self.paused:
+            self._schedule = None
+            self.last_valid_wall = time.monotonic()
+        response.success = True
+        response.message = f"{'paused' if self.paused else 'resumed'} at sim time {self.t_ns / 1e9:.3f} s"
+        self._publish_status()
+        return response
+
+    def _on_step_once(self, request, response):
+        if not self.paused:
+            response.success = False
+            response.message = "not paused: call /qmlp/pause with data=true first"
+            return response
+        self.steps_allowed += self.cfg.pause_step_count
+        self._schedule = None
+        self.last_valid_wall = time.monotonic()
+        response.success = True
+        response.message = f"advancing {self.cfg.pause_step_count} step(s)"
+        return response
+
+    # --- the loop ------------------------------------------------------------------------------
+    def run(self, executor) -> int:
+        """Step until `episodes` are done or a stop is requested; returns the exit status.
+
+        The loop is ours rather than an executor's timer: lockstep must step as soon as its
+        action arrives, and realtime must tick on an absolute schedule. Actions come through
+        `Pump` (a wait set on the action subscription alone); services and parameters through
+        `executor.spin_once(0)` every HOUSEKEEPING_S.
+        """
+        self.executor_ref = executor
+        if self.cfg.mode == "lockstep":
+            self._wait_for_policy()
+        while not (self.done or self.stop_requested) and self.context.ok():
+            self._housekeeping()
+            if self.reset_pending or self.core.done:
+                self._begin_episode()
+                continue
+            if self.paused and self.steps_allowed == 0:
+                self.pump.pump(HOUSEKEEPING_S)
+                continue
+            stepped = self._lockstep_step() if self.cfg.mode == "lockstep" else self._realtime_tick()
+            if stepped and self.paused:
+                self.steps_allowed -= 1
+        return 0
+
+    def _wait_for_policy(self) -> None:
+        """Lockstep: publish the first observation only once a policy can hear it and answer.
+
+        Without this the first observation goes out before DDS discovery has matched the
+        policy, and the first step waits for the watchdog.
+        """
+        logged = False
+        while not (self.stop_requested or self.done) and self.context.ok():
+            if self.pub_obs.get_subscription_count() and self.sub_action.get_publisher_count():
+                break
+            if not logged:
+                self.get_logger().info(f"lockstep: waiting for a policy (a subscriber of {self.pub_obs.topic_name} "
+                                       f"and a publisher of {self.sub_action.topic_name})")
+                logged = True
+            self._housekeeping()
+            time.sleep(HOUSEKEEPING_S)
+        settle = time.monotonic() + SETTLE_S
+        while time.monotonic() < settle:  # let the other direction of discovery complete too
+            self._housekeeping()
+            self.pump.pump(0.01)
+
+    def _interrupted(self) -> bool:
+        return (self.stop_requested or self.reset_pending or (self.paused and self.steps_allowed == 0)
+                or not self.context.ok())
+
+    def _housekeeping(self) -> None:
+        now = time.monotonic()
+        if now < self._next_housekeeping:
+            return
+        self._next_housekeeping = now + HOUSEKEEPING_S
+        for _ in range(4):  # spin_once runs one ready callback; a few cover bursts of requests
+            self.executor_ref.spin_once(timeout_sec=0)
+        if now >= self._next_status:
+            self._next_status = now + STATUS_PERIOD_S
+            self._publish_status()
+
+    def _lockstep_step(self) -> bool:
+        if self.obs_dropped:
+            return self._step(self.held[0], self.held[1], T.FLAG_DROPPED)
+        deadline = time.monotonic() + self.cfg.watchdog_timeout
+        while self.answer is None:
+            if self._interrupted():
+                return False
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return self._watchdog()
+            self.pump.pump(min(remaining, HOUSEKEEPING_S))
+            self._housekeeping()
+        a, clipped = self.answer
+        return self._step(a, self.obs_ns, T.FLAG_CLIPPED if clipped else 0)
+
+    def _watchdog(self) -> bool:
+        self.n.watchdog += 1
+        self.get_logger().warning(f"no valid action within {self.cfg.watchdog_timeout:g} s: safe action applied",
+                                  throttle_duration_sec=LOG_THROTTLE_S)
+        return self._step(self.core.safe_action, NO_STAMP, T.FLAG_WATCHDOG)
+
+    def _realtime_tick(self) -> bool:
+        now = time.monotonic()
+        if self._schedule is None:
+            period = self.limits.dt * self.cfg.rate_factor
+            self._schedule = [now, period, 1]
+            self._next_tick = now + period * (1 + self.jitter.offset())
+        while True:
+            now = time.monotonic()
+            if now >= self._next_tick:
+                break
+            if self._interrupted():
+                return False
+            self.pump.pump(min(self._next_tick - now, HOUSEKEEPING_S))
+            self._housekeeping()
+        self._period_err[self._period_n % PERIOD_WINDOW] = now - self._next_tick
+        self._period_n += 1
+        # --- choose the action for this tick ------------------------------------------------
+        flags = T.FLAG_DROPPED if self.obs_dropped else 0
+        if now - self.last_valid_wall > self.cfg.watchdog_timeout:
+            stepped = self._watchdog()
+        elif self.latest_new:
+            a, ns, clipped = self.latest
+            self.latest_new = False
+            if ns != self.obs_ns:
+                self.n.late += 1
+                flags |= T.FLAG_LATE
+            stepped = self._step(a, ns, flags | (T.FLAG_CLIPPED if clipped else 0))
+        else:
+            self.n.missing += 1
+            stepped = self._step(self.held[0], self.held[1], flags | T.FLAG_LATE)
+        # --- schedule the next tick ------------------------------------------------------------
+        t0, period, k = self._schedule
+        k += 1
+        if time.monotonic() - (t0 + k * period) > period:
+            self.n.overruns += 1
+            t0, k = time.monotonic(), 1
+        self._schedule = [t0, period, k]
+        self._next_tick = t0 + period * (k + self.jitter.offset())
+        return stepped
+
+    # --- one env step and what it publishes ----------------------------------------------------
+    def _step(self, action: np.ndarray, answers_ns: int, flags: int) -> bool:
+        self.held = (action, answers_ns)
+        r = self.core.step(action, tag=(answers_ns, flags), checked=True)
+        applied_ns, applied_flags = r.applied_tag if r.applied_tag is not None else (NO_STAMP, 0)
+        self.t_ns += self.dt_ns
+        ns = self.t_ns
+        done = r.terminated or r.truncated
+        if done:
+            self.terminal_ns = ns
+        self._publish_observation(r.obs, ns)
+        m = self.msg_step
+        _stamp(m.header.stamp, ns)
+        m.position = [r.reward, float(r.terminated), float(r.truncated), float(self.episode),
+                      float(self.core.episode_length), applied_ns / 1e9 if applied_ns != NO_STAMP else math.nan,
+                      float(applied_flags)]
+        m.effort = r.applied_action
+        self.pub_step.publish(m)
+        self._publish_joints_and_clock(ns)
+        if done:
+            self._end_episode("terminated" if r.terminated else "truncated")
+        return True
+
+    def _publish_observation(self, obs: np.ndarray, ns: int) -> None:
+        self.obs_ns = ns
+        self.answer = None
+        self.obs_dropped = self.drop.draw()
+        if self.obs_dropped:
+            self.n.dropped += 1
+            return
+        m = self.msg_obs
+        _stamp(m.header.stamp, ns)
+        m.position = obs
+        self.pub_obs.publish(m)
+
+    def _publish_joints_and_clock(self, ns: int) -> None:
+        m = self.msg_joints
+        _stamp(m.header.stamp, ns)
+        m.position, m.velocity, m.effort = self.joints.read()
+        self.pub_joints.publish(m)
+        _stamp(self.msg_clock.clock, ns)
+        self.pub_clock.publish(self.msg_clock)
+
+    # --- episodes --------------------------------------------------------------------------------
+    def _next_seed(self) -> int:
+        return episode_seed(self._seed_base, self._seed_index)
+
+    def _begin_episode(self) -> None:
+        if self.reset_pending and not self.core.done:
+            self.n.interrupted += 1
+            self._end_episode("reset")
+        self.reset_pending = False
+        if self.done:
+            return
+        self.episode += 1
+        self.episode_seed = self._next_seed()
+        self._seed_index += 1
+        obs = self.core.reset(seed=self.episode_seed)
+        self.drop.reseed(self.cfg.perturb_seed, self.episode_seed)
+        self.jitter.reseed(self.cfg.perturb_seed, self.episode_seed)
+        self.held = (self.core.safe_action, NO_STAMP)
+        self.latest, self.latest_new = None, False
+        self.last_valid_wall = time.monotonic()
+        self._schedule = None
+        self.t_ns += self.dt_ns
+        ns = self.episode_start_ns = self.t_ns
+        self._publish_event({"event": "start", "episode": self.episode, "seed": self.episode_seed,
+                             "stamp": ns / 1e9, "dynamics": self.core.scales.as_dict()})
+        self._publish_perturbations()
+        self._publish_observation(obs, ns)
+        self._publish_joints_and_clock(ns)
+
+    def _end_episode(self, reason: str) -> None:
+        core = self.core
+        self._publish_event({"event": "end", "episode": self.episode, "seed": self.episode_seed,
+                             "stamp": self.t_ns / 1e9, "return": core.episode_return,
+                             "length": core.episode_length, "terminated": reason == "terminated",
+                             "truncated": reason == "truncated", "reason": reason})
+        core.done = True
+        if reason != "reset":
+            self.n.episodes += 1
+            if self.cfg.episodes and self.n.episodes >= self.cfg.episodes:
+                self.done = True
+
+    def _publish_event(self, event: dict) -> None:
+        self.pub_episode.publish(String(data=json.dumps(event)))
+
+    def _publish_perturbations(self) -> None:
+        cfg = self.cfg
+        obs_k, act_k = effective_latency(cfg, self.limits.dt)
+        d = {"action_noise": cfg.action_noise, "obs_noise": cfg.obs_noise,
+             "obs_latency_steps": obs_k, "action_latency_steps": act_k,
+             "obs_latency_ms": cfg.obs_latency_ms, "action_latency_ms": cfg.action_latency_ms,
+             "drop_prob": cfg.drop_prob, "period_jitter": cfg.period_jitter,
+             "mass_scale_range": list(cfg.mass_scale), "friction_scale_range": list(cfg.friction_scale),
+             "gear_scale_range": list(cfg.gear_scale), "perturb_seed": cfg.perturb_seed,
+             "episode": self.episode, "dynamics": self.core.scales.as_dict()}
+        text = json.dumps(d)
+        if text == self._perturb_json:
+            return
+        self._perturb_json = text
+        d["stamp"] = self.t_ns / 1e9
+        self.pub_perturb.publish(String(data=json.dumps(d)))
+
+    # --- status and exit ---------------------------------------------------------------------------
+    def status(self, state: str | None = None) -> dict:
+        c, n = self.core.counters, self.n
+        now = time.monotonic()
+        rate = (c.steps - self._status_steps) / max(now - self._status_wall, 1e-9)
+        self._status_steps, self._status_wall = c.steps, now
+        if state is None:
+            state = "done" if self.done else "paused" if self.paused else "running"
+        d = {"state": state, "mode": self.cfg.mode, "sim_time": self.t_ns / 1e9, "episode": self.episode,
+             "steps": c.steps, "episodes": n.episodes, "interrupted": n.interrupted, "rejected": c.rejected,
+             "clipped": c.clipped, "watchdog": n.watchdog, "late": n.late, "missing": n.missing,
+             "dropped": n.dropped, "stale": n.stale, "overruns": n.overruns, "steps_per_s": round(rate, 1)}
+        if self._period_n:
+            e = self._period_err[: min(self._period_n, PERIOD_WINDOW)] * 1e3
+            p50, p90, p99 = np.percentile(e, [50, 90, 99])
+            d["period_error_ms"] = {"n": int(e.size), "p50": round(float(p50), 3), "p90": round(float(p90), 3),
+                                    "p99": round(float(p99), 3), "max": round(float(e.max()), 3)}
+        return d
+
+    def _publish_status(self, state: str | None = None) -> None:
+        self.pub_status.publish(String(data=json.dumps(self.status(state))))
+
+    def finish(self) -> None:
+        """Publish the last status and give subscribers a moment to receive what was sent."""
+        self._publish_status("done" if self.done else "stopped")
+        for pub in (self.pub_step, self.pub_episode, self.pub_status):
+            pub.wait_for_all_acked(Duration(seconds=1.0))
+
+    def close(self) -> None:
+        self.core.close()
+
+
+def main(env_id: str, max_episode_steps: int = 0, ros_args: list[str] | None = None) -> int:
+    """Run the bridge until done; returns the exit status. Raises BridgeError for a bad start."""
+    ensure_local_discovery()
+    args = ["qmlp-bridge", "--ros-args", *ros_args] if ros_args else ["qmlp-bridge"]
+    try:
+        # Our own SIGINT/SIGTERM handlers (below) ask the loop to stop, so that it can still
+        # publish its last status; rclpy's would shut the context down under it.
+        try:
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        except ROS_ARG_ERRORS as e:
+            raise BridgeError(f"cannot start ROS with arguments {' '.join(args[1:])!r}: {e}") from None
+        node = BridgeNode(env_id, max_episode_steps)
+
+        def stop(signum, frame):
+            node.stop_requested = True
+
+        signal.signal(signal.SIGINT, stop)
+        signal.signal(signal.SIGTERM, stop)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        try:
+            rc = node.run(executor)
+            node.finish()
+            return rc
+        finally:
+            executor.shutdown(timeout_sec=0)
+            node.close()
+            node.destroy_node()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        rclpy.try_shutdown()

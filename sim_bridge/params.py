@@ -1,0 +1,204 @@
+"""The bridge's parameters: one typed, frozen config, converted and checked here (no ROS).
+
+The node declares one ROS parameter per field (the docstring under each field is its
+description), converts what `--ros-args -p` or a SetParameters call gives with
+`config_from_values`, and refuses a change whose `problems` list is not empty.
+Numbers are accepted as int or float (`-p rate_factor:=1` works).
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .perturb import DynamicsRanges, check_jitter, check_probability, check_range, latency_steps
+
+MODES = ("lockstep", "realtime")
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    mode: str = "lockstep"
+    """`lockstep`: publish an observation, wait for the action answering it, step (deterministic).
+    `realtime`: step every env dt x rate_factor wall seconds with the latest action (zero-order hold)."""
+    seed: int = 0
+    """seed of the next episode; episode i after it is seeded seed + i (setting it restarts the sequence)"""
+    episodes: int = 0
+    """exit (status 0) after this many complete episodes; 0 = run forever"""
+    rate_factor: float = 1.0
+    """realtime: wall seconds per env step = env dt x rate_factor (1 = real time, 0.1 = 10x faster)"""
+    watchdog_timeout: float = 0.5
+    """wall seconds without a valid action before the safe action is applied (both modes)"""
+    safe_action: tuple[float, ...] = ()
+    """action applied by the watchdog, at episode start under action latency, and for dropped
+    observations with nothing to hold; within the bounds; empty = zeros (clipped into the bounds)"""
+    action_noise: float = 0.0
+    """sigma of the paper's action noise: a' = clip(a + clip(N(0, sigma), -0.5, 0.5), low, high)"""
+    obs_noise: float = 0.0
+    """sigma of the paper's observation noise: s' = s + clip(N(0, sigma), -0.5, 0.5)"""
+    obs_latency_steps: int = 0
+    """observation latency in env steps: the observation sent after step t is the one from step t - k"""
+    action_latency_steps: int = 0
+    """action latency in env steps: the action applied at step t is the one chosen at step t - k"""
+    obs_latency_ms: float = 0.0
+    """more observation latency, in ms of sim time, rounded to whole env steps"""
+    action_latency_ms: float = 0.0
+    """more action latency, in ms of sim time, rounded to whole env steps"""
+    drop_prob: float = 0.0
+    """probability that an observation message is lost (not published); its step holds the last action"""
+    period_jitter: float = 0.0
+    """realtime: each tick moves by U(-j, j) periods from its nominal time, j in [0, 0.5)"""
+    mass_scale: tuple[float, float] = (1.0, 1.0)
+    """[lo, hi]: body masses and inertias scaled by U(lo, hi), drawn per episode at reset (MuJoCo envs)"""
+    friction_scale: tuple[float, float] = (1.0, 1.0)
+    """[lo, hi]: geom friction scaled by U(lo, hi), drawn per episode at reset (MuJoCo envs)"""
+    gear_scale: tuple[float, float] = (1.0, 1.0)
+    """[lo, hi]: actuator gear (strength) scaled by U(lo, hi), drawn per episode at reset (MuJoCo envs)"""
+    perturb_seed: int = 0
+    """seed of the perturbation draws (dynamics, drops, jitter), combined with each episode's seed"""
+    pause_step_count: int = 1
+    """steps that one /qmlp/step_once call advances while paused"""
+
+    @property
+    def dynamics(self) -> DynamicsRanges:
+        return DynamicsRanges(self.mass_scale, self.friction_scale, self.gear_scale)
+
+
+FIELDS = {f.name: f for f in dataclasses.fields(BridgeConfig)}
+
+
+def field_docs() -> dict[str, str]:
+    """The docstring under each BridgeConfig field, one line each (the parameters' descriptions)."""
+    body = ast.parse(inspect.getsource(BridgeConfig)).body[0].body
+    docs = {}
+    for node, nxt in zip(body, body[1:], strict=False):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(nxt, ast.Expr)
+                and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
+            docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+@dataclass(frozen=True)
+class EnvLimits:
+    """What validation needs to know about the env."""
+
+    act_dim: int
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+    dt: float | None
+    mujoco: bool
+
+
+def _kind(v) -> str:
+    return type(v).__name__
+
+
+def _number(name: str, v) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ValueError(f"{name} must be a number, got {v!r} ({_kind(v)})")
+    return float(v)
+
+
+def _integer(name: str, v) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ValueError(f"{name} must be an integer, got {v!r} ({_kind(v)})")
+    return int(v)
+
+
+def _numbers(name: str, v) -> tuple[float, ...]:
+    if isinstance(v, str | bytes) or not hasattr(v, "__iter__"):
+        raise ValueError(f"{name} must be a list of numbers, got {v!r} ({_kind(v)})")
+    return tuple(_number(f"{name}[{i}]", x) for i, x in enumerate(v))
+
+
+def convert(name: str, value):
+    """One parameter value as its BridgeConfig field type; ValueError names what was wrong."""
+    if name not in FIELDS:
+        raise ValueError(f"unknown parameter {name!r}")
+    default = FIELDS[name].default
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ValueError(f"{name} must be a string, got {value!r} ({_kind(value)})")
+        return value
+    if isinstance(default, int):
+        return _integer(name, value)
+    if isinstance(default, float):
+        return _number(name, value)
+    return _numbers(name, value)
+
+
+def config_from_values(values: dict, base: BridgeConfig | None = None) -> BridgeConfig:
+    """`base` with the given parameter values replaced (unknown names ignored, for ROS's own)."""
+    base = base or BridgeConfig()
+    changes = {k: convert(k, v) for k, v in values.items() if k in FIELDS}
+    return dataclasses.replace(base, **changes)
+
+
+def problems(cfg: BridgeConfig, env: EnvLimits) -> list[str]:
+    """Everything wrong with `cfg` for this env, each as a sentence saying what to do."""
+    out: list[str] = []
+
+    def check(fn, *args):
+        try:
+            fn(*args)
+        except ValueError as e:
+            out.append(str(e))
+
+    if cfg.mode not in MODES:
+        out.append(f"mode must be one of {', '.join(MODES)}, got {cfg.mode!r}")
+    if cfg.episodes < 0:
+        out.append(f"episodes must be >= 0 (0 = forever), got {cfg.episodes}")
+    if not (math.isfinite(cfg.rate_factor) and cfg.rate_factor > 0):
+        out.append(f"rate_factor must be a number > 0, got {cfg.rate_factor:g}")
+    if not (math.isfinite(cfg.watchdog_timeout) and cfg.watchdog_timeout > 0):
+        out.append(f"watchdog_timeout must be seconds > 0, got {cfg.watchdog_timeout:g}")
+    if cfg.safe_action:
+        a = np.asarray(cfg.safe_action)
+        if a.size != env.act_dim:
+            out.append(f"safe_action has {a.size} values, the env expects {env.act_dim} (or [] for zeros)")
+        elif not np.all(np.isfinite(a)):
+            out.append("safe_action must be finite")
+        else:
+            bad = np.flatnonzero((a < np.asarray(env.low)) | (a > np.asarray(env.high)))
+            if bad.size:
+                i = int(bad[0])
+                out.append(f"safe_action[{i}] = {a[i]:g} lies outside the action bounds "
+                           f"[{env.low[i]:g}, {env.high[i]:g}]")
+    for name in ("action_noise", "obs_noise"):
+        v = getattr(cfg, name)
+        if not (math.isfinite(v) and v >= 0):
+            out.append(f"{name} must be a sigma >= 0, got {v:g}")
+    for name in ("obs_latency_steps", "action_latency_steps"):
+        if getattr(cfg, name) < 0:
+            out.append(f"{name} must be >= 0, got {getattr(cfg, name)}")
+    for name in ("obs_latency_ms", "action_latency_ms"):
+        v = getattr(cfg, name)
+        if not (math.isfinite(v) and v >= 0):
+            out.append(f"{name} must be >= 0 ms, got {v:g}")
+        elif v > 0:
+            check(latency_steps, 0, v, env.dt)
+    check(check_probability, cfg.drop_prob, "drop_prob")
+    check(check_jitter, cfg.period_jitter)
+    ranges_ok = True
+    for name in ("mass_scale", "friction_scale", "gear_scale"):
+        try:
+            check_range(getattr(cfg, name), name)
+        except ValueError as e:
+            out.append(str(e))
+            ranges_ok = False
+    if ranges_ok and not env.mujoco and not cfg.dynamics.nominal:
+        out.append("mass_scale, friction_scale and gear_scale need a MuJoCo env; leave them at [1.0, 1.0]")
+    if cfg.pause_step_count < 1:
+        out.append(f"pause_step_count must be >= 1, got {cfg.pause_step_count}")
+    return out
+
+
+def effective_latency(cfg: BridgeConfig, dt: float | None) -> tuple[int, int]:
+    """(observation, action) latency in whole env steps."""
+    return (latency_steps(cfg.obs_latency_steps, cfg.obs_latency_ms, dt),
+            latency_steps(cfg.action_latency_steps, cfg.action_latency_ms, dt))

@@ -1,0 +1,174 @@
+"""A minimal stand-in for the policy node: answers every observation, optionally records.
+
+For tests and benchmarks of the bridge, not for control. It answers each
+`/qmlp/observation` with a `/qmlp/action` stamped with the observation's stamp, by one of
+the built-in `--policy` rules:
+    zeros    the zero action
+    random   uniform in the action bounds, from a Generator seeded `--seed` (one draw per
+             observation received, so lockstep runs are reproducible)
+and, with `--record FILE.npz`, saves what it saw: observation stamps (ns) and vectors, the
+actions it sent, `/qmlp/step` stamps and values, and the `/qmlp/episode` events (JSON).
+With `--exit-when-done` it exits once `/qmlp/bridge_status` says the bridge is done.
+
+    python -m sim_bridge.responder --env HalfCheetah-v5 --policy random --record out.npz
+The `Responder` class is the same thing in-process, with any `answer(stamp_ns, obs)`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+
+from . import topics as T
+from .pump import Pump
+
+Answer = Callable[[int, np.ndarray], "list | np.ndarray | None"]
+"""(observation stamp in ns, observation) -> the action to send, or None to stay silent"""
+
+
+class Responder(Node):
+    """Answers observations with `answer`; `pump(timeout)` handles what has arrived."""
+
+    def __init__(self, answer: Answer, *, record: bool = False, watch: bool = True, name: str = "responder",
+                 **node_kwargs) -> None:
+        super().__init__(name, **node_kwargs)
+        self.answer = answer
+        self.record = record
+        self.pub_action = self.create_publisher(JointState, T.ACTION, T.qos("loop"))
+        subs = [self.create_subscription(JointState, T.OBSERVATION, self._on_obs, T.qos("loop"))]
+        if watch:
+            subs += [self.create_subscription(JointState, T.STEP, self._on_step, T.qos("loop")),
+                     self.create_subscription(String, T.EPISODE, self._on_episode, T.qos("events")),
+                     self.create_subscription(String, T.BRIDGE_STATUS, self._on_status, T.qos("latched")),
+                     self.create_subscription(String, T.PERTURBATIONS, self._on_perturb, T.qos("latched"))]
+        self.pump_ = Pump(self, subs)
+        self.msg = JointState()
+        self.obs_stamps: list[int] = []
+        self.obs: list[np.ndarray] = []
+        self.actions: list[np.ndarray] = []
+        self.step_stamps: list[int] = []
+        self.steps: list[np.ndarray] = []
+        self.applied: list[np.ndarray] = []
+        self.events: list[dict] = []
+        self.perturbations: list[dict] = []
+        self.status: dict = {}
+        self.n_obs = 0
+
+    # --- callbacks ---------------------------------------------------------------------------
+    def _on_obs(self, msg: JointState) -> None:
+        st = msg.header.stamp
+        ns = st.sec * 1_000_000_000 + st.nanosec
+        obs = np.frombuffer(msg.position, dtype=np.float64) if len(msg.position) else np.zeros(0)
+        self.n_obs += 1
+        a = self.answer(ns, obs)
+        if self.record:
+            self.obs_stamps.append(ns)
+            self.obs.append(obs.copy())
+        if a is None:
+            return
+        m = self.msg
+        m.header.stamp = msg.header.stamp
+        m.effort = a if isinstance(a, np.ndarray) else np.asarray(a, dtype=np.float64)
+        self.pub_action.publish(m)
+        if self.record:
+            self.actions.append(np.array(a, dtype=np.float64))
+
+    def _on_step(self, msg: JointState) -> None:
+        if self.record:
+            st = msg.header.stamp
+            self.step_stamps.append(st.sec * 1_000_000_000 + st.nanosec)
+            self.steps.append(np.array(msg.position))
+            self.applied.append(np.array(msg.effort))
+
+    def _on_episode(self, msg: String) -> None:
+        self.events.append(json.loads(msg.data))
+
+    def _on_status(self, msg: String) -> None:
+        self.status = json.loads(msg.data)
+
+    def _on_perturb(self, msg: String) -> None:
+        self.perturbations.append(json.loads(msg.data))
+
+    # --- driving -----------------------------------------------------------------------------
+    def pump(self, timeout_s: float = 0.05) -> int:
+        return self.pump_.pump(timeout_s)
+
+    def spin_until(self, pred: Callable[[], bool], timeout_s: float, what: str = "condition") -> None:
+        """Pump until `pred()` holds; TimeoutError (naming `what` and the last status) if it does not."""
+        deadline = time.monotonic() + timeout_s
+        while not pred():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"timed out after {timeout_s:g} s waiting for {what}; last status {self.status}")
+            self.pump(0.02)
+
+    def save(self, path: str) -> None:
+        np.savez(path, obs_stamps=np.array(self.obs_stamps, dtype=np.int64),
+                 obs=np.array(self.obs), actions=np.array(self.actions),
+                 step_stamps=np.array(self.step_stamps, dtype=np.int64), steps=np.array(self.steps),
+                 applied=np.array(self.applied), events=json.dumps(self.events), status=json.dumps(self.status))
+
+
+def policy(name: str, env_id: str, seed: int) -> Answer:
+    from .envs import env_info
+
+    info = env_info(env_id)
+    low, high = np.asarray(info.action_low), np.asarray(info.action_high)
+    if name == "zeros":
+        zero = np.clip(np.zeros(info.act_dim), low, high)
+        return lambda ns, obs: zero
+    if name == "random":
+        rng = np.random.default_rng(seed)
+        return lambda ns, obs: rng.uniform(low, high)
+    raise ValueError(f"unknown policy {name!r}: choose zeros or random")
+
+
+def main(argv: list[str] | None = None) -> int:
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    from .ros_env import ensure_local_discovery
+
+    p = argparse.ArgumentParser(prog="python -m sim_bridge.responder", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="HalfCheetah-v5")
+    p.add_argument("--policy", default="random", choices=("zeros", "random"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--record", help="save what was seen to this .npz at exit")
+    p.add_argument("--exit-when-done", action="store_true", help="exit when the bridge's status says done")
+    p.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[])
+    args = p.parse_args(argv)
+    ensure_local_discovery()
+    rclpy.init(args=["responder", "--ros-args", *args.ros_args] if args.ros_args else ["responder"],
+               signal_handler_options=SignalHandlerOptions.NO)
+    stop = []
+    signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    node = Responder(policy(args.policy, args.env, args.seed), record=bool(args.record),
+                     watch=bool(args.record) or args.exit_when_done)
+    try:
+        print("responder ready", flush=True)
+        while not stop and rclpy.ok():
+            node.pump(0.05)
+            if args.exit_when_done and node.status.get("state") in ("done", "stopped"):
+                for _ in range(5):  # what the bridge sent just before its last status
+                    node.pump(0.01)
+                break
+    finally:
+        if args.record:
+            node.save(args.record)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
