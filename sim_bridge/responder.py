@@ -22,24 +22,35 @@ import signal
 import sys
 import time
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from . import topics as T
 from .pump import Pump
 
-Answer = Callable[[int, np.ndarray], "list | np.ndarray | None"]
-"""(observation stamp in ns, observation) -> the action to send, or None to stay silent"""
+
+class Reply(NamedTuple):
+    """One action message; `stamp_ns` None = the observation's own stamp."""
+
+    action: object
+    stamp_ns: int | None = None
+
+
+Answer = Callable[[int, np.ndarray], "np.ndarray | list[float] | list[Reply] | None"]
+"""(observation stamp in ns, observation) -> the action to send, a list of Replies to send
+in order (tests of bad input), or None to stay silent"""
 
 
 class Responder(Node):
     """Answers observations with `answer`; `pump(timeout)` handles what has arrived."""
 
-    def __init__(self, answer: Answer, *, record: bool = False, watch: bool = True, name: str = "responder",
-                 **node_kwargs) -> None:
+    def __init__(self, answer: Answer, *, record: bool = False, watch: bool = True, clock: bool = False,
+                 name: str = "responder", **node_kwargs) -> None:
         super().__init__(name, **node_kwargs)
         self.answer = answer
         self.record = record
@@ -50,6 +61,11 @@ class Responder(Node):
                      self.create_subscription(String, T.EPISODE, self._on_episode, T.qos("events")),
                      self.create_subscription(String, T.BRIDGE_STATUS, self._on_status, T.qos("latched")),
                      self.create_subscription(String, T.PERTURBATIONS, self._on_perturb, T.qos("latched"))]
+        if clock:
+            subs.append(self.create_subscription(Clock, T.CLOCK, self._on_clock, T.qos("clock")))
+        self.clock_ns: list[int] = []
+        self.obs_wall: list[float] = []
+        self.step_wall: list[float] = []
         self.pump_ = Pump(self, subs)
         self.msg = JointState()
         self.obs_stamps: list[int] = []
@@ -73,19 +89,27 @@ class Responder(Node):
         if self.record:
             self.obs_stamps.append(ns)
             self.obs.append(obs.copy())
+        if self.record:
+            self.obs_wall.append(time.monotonic())
         if a is None:
             return
+        replies = a if isinstance(a, list) and a and isinstance(a[0], Reply) else [Reply(a)]
         m = self.msg
-        m.header.stamp = msg.header.stamp
-        m.effort = a if isinstance(a, np.ndarray) else np.asarray(a, dtype=np.float64)
-        self.pub_action.publish(m)
+        for r in replies:
+            if r.stamp_ns is None:
+                m.header.stamp = msg.header.stamp
+            else:
+                m.header.stamp.sec, m.header.stamp.nanosec = divmod(r.stamp_ns, 1_000_000_000)
+            m.effort = np.asarray(r.action, dtype=np.float64)
+            self.pub_action.publish(m)
         if self.record:
-            self.actions.append(np.array(a, dtype=np.float64))
+            self.actions.append(np.array(replies[-1].action, dtype=np.float64))
 
     def _on_step(self, msg: JointState) -> None:
         if self.record:
             st = msg.header.stamp
             self.step_stamps.append(st.sec * 1_000_000_000 + st.nanosec)
+            self.step_wall.append(time.monotonic())
             self.steps.append(np.array(msg.position))
             self.applied.append(np.array(msg.effort))
 
@@ -94,6 +118,9 @@ class Responder(Node):
 
     def _on_status(self, msg: String) -> None:
         self.status = json.loads(msg.data)
+
+    def _on_clock(self, msg: Clock) -> None:
+        self.clock_ns.append(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
 
     def _on_perturb(self, msg: String) -> None:
         self.perturbations.append(json.loads(msg.data))

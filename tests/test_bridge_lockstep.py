@@ -1,0 +1,270 @@
+"""The bridge in lockstep over real DDS: determinism, parity with Gymnasium, clock, services.
+
+Each test starts `qmlp bridge` as its own process in its own ROS domain; the policy side is
+either `python -m sim_bridge.responder` (another process) or a Responder in this process.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from rclpy.signals import SignalHandlerOptions
+from std_srvs.srv import SetBool, Trigger
+
+from sim_bridge import topics as T
+from sim_bridge.responder import Responder
+from tests.ros_helpers import qmlp_cmd, wait_for
+
+pytestmark = pytest.mark.ros
+ENV, DT_NS = "HalfCheetah-v5", 50_000_000
+
+
+def bridge_cmd(max_steps: int, **params) -> list[str]:
+    ros = []
+    for k, v in params.items():
+        ros += ["-p", f"{k}:={v}"]
+    return qmlp_cmd("bridge", "--env", ENV, "--max-episode-steps", str(max_steps), "--ros-args", *ros)
+
+
+@pytest.fixture
+def client(ros_domain):
+    """make(answer, **kw) -> a Responder in this process, in the test's domain, with an executor."""
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=ros_domain, signal_handler_options=SignalHandlerOptions.NO)
+    made = []
+
+    def make(answer, **kw):
+        node = Responder(answer, record=True, context=ctx, **kw)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        node.executor_ = ex
+        made.append((node, ex))
+        return node
+
+    try:
+        yield make
+    finally:
+        for node, ex in made:
+            ex.shutdown(timeout_sec=0)
+            node.destroy_node()
+        ctx.try_shutdown()
+
+
+def call(node, srv_type, name, request, timeout=10.0):
+    cli = node.create_client(srv_type, name)
+    assert cli.wait_for_service(timeout_sec=timeout), f"service {name} not available"
+    fut = cli.call_async(request)
+    node.executor_.spin_until_future_complete(fut, timeout_sec=timeout)
+    assert fut.done(), f"no answer from {name} in {timeout} s"
+    return fut.result()
+
+
+def finished(bridge, timeout=60.0) -> int:
+    rc = bridge.wait(timeout)
+    assert rc == 0, bridge.output()[-3000:]
+    return rc
+
+
+# --- determinism and parity ------------------------------------------------------------------
+@pytest.mark.timeout(90)
+def test_lockstep_same_seed_same_episodes_and_gymnasium_parity(procs, tmp_path):
+    runs = []
+    for i in range(2):
+        rec = tmp_path / f"run{i}.npz"
+        resp = procs.start([*qmlp_cmd()[:2], "sim_bridge.responder", "--env", ENV, "--policy", "random",
+                            "--seed", "1", "--record", str(rec), "--exit-when-done"], f"responder{i}")
+        bridge = procs.start(bridge_cmd(60, seed=5, episodes=2), f"bridge{i}")
+        finished(bridge)
+        assert resp.wait(20) == 0, resp.output()
+        runs.append(np.load(rec))
+    a, b = runs
+    status = json.loads(str(a["status"]))
+    assert status["state"] == "done" and status["episodes"] == 2 and status["watchdog"] == 0
+    assert status["stale"] == 0 and status["rejected"] == 0
+    # 2 episodes x (reset + 60 steps) observations, none lost, identical in both runs
+    assert a["obs"].shape == (122, 17)
+    np.testing.assert_array_equal(a["obs"], b["obs"])
+    np.testing.assert_array_equal(a["obs_stamps"], b["obs_stamps"])
+    assert np.all(np.diff(a["obs_stamps"]) == DT_NS)  # the clock ticks once per step and per reset
+
+    # parity: a plain Gymnasium env fed the same seeds and the actions the responder sent
+    events = json.loads(str(a["events"]))
+    seeds = [e["seed"] for e in events if e["event"] == "start"]
+    assert seeds == [5, 6]
+    obs, acts = a["obs"], a["actions"]
+    env = gym.make(ENV, max_episode_steps=60)
+    i = 0
+    for seed in seeds:
+        o, _ = env.reset(seed=seed)
+        np.testing.assert_array_equal(obs[i], o)
+        for t in range(60):
+            o, *_ = env.step(acts[i + t])
+            np.testing.assert_array_equal(obs[i + t + 1], o)
+        i += 61
+    env.close()
+    # what the bridge says it applied is what was sent (no noise configured)
+    np.testing.assert_array_equal(a["applied"][:60], acts[:60])
+
+
+# --- bad input and the watchdog ------------------------------------------------------------------
+@pytest.mark.timeout(60)
+def test_bad_actions_are_rejected_or_clipped_and_watchdog_applies_safe_action(procs, client):
+    from sim_bridge.responder import Reply
+
+    good = np.full(6, 0.3)
+    prev = {}
+
+    def answer(ns, obs):
+        j = (ns - prev.setdefault("start", ns)) // DT_NS  # observation index in the episode
+        last = prev.get("last", ns)
+        prev["last"] = ns
+        script = {
+            0: [Reply(np.zeros(5)), Reply(good)],  # wrong length, then a good one
+            1: [Reply([0, np.nan, 0, 0, 0, 0]), Reply(good)],
+            2: [Reply([0, 0, np.inf, 0, 0, -np.inf]), Reply(good)],
+            3: [Reply([2.0, -3.0, 0, 0, 0, 0.5])],  # out of bounds: clipped
+            4: [Reply(good, last), Reply(good)],  # answers the previous observation: stale
+            5: [Reply([])],  # empty effort: rejected, nothing else comes -> watchdog
+            6: None,  # silence -> watchdog
+        }
+        return script.get(j, good)
+
+    me = client(answer)
+    bridge = procs.start(bridge_cmd(12, episodes=1, watchdog_timeout=0.3, safe_action="[0.1,0.1,0.1,0.1,0.1,0.1]"),
+                         "bridge")
+    me.spin_until(lambda: me.status.get("state") == "done", 40, "the bridge to finish")
+    finished(bridge)
+    st = me.status
+    assert (st["rejected"], st["clipped"], st["stale"], st["watchdog"]) == (4, 1, 1, 2), st
+    steps, applied = np.array(me.steps), np.array(me.applied)
+    flags = steps[:, T.STEP_FIELDS.index("flags")].astype(int)
+    stamps = steps[:, T.STEP_FIELDS.index("action_stamp")]
+    np.testing.assert_array_equal(applied[[0, 1, 2, 4]], np.tile(good, (4, 1)))
+    np.testing.assert_array_equal(applied[3], [1.0, -1.0, 0, 0, 0, 0.5])
+    assert flags[3] == T.FLAG_CLIPPED
+    for k in (5, 6):
+        assert flags[k] == T.FLAG_WATCHDOG and math.isnan(stamps[k])
+        np.testing.assert_array_equal(applied[k], np.full(6, 0.1))
+    assert np.all(np.isfinite(applied)) and len(applied) == 12
+    out = bridge.output()
+    assert "rejected action" in out and "expects 6" in out and "no valid action within 0.3 s" in out
+
+
+# --- clock, services, runtime parameters, SIGINT ---------------------------------------------------------
+@pytest.mark.timeout(60)
+def test_clock_monotonic_across_resets_services_and_parameters(procs, client):
+    me = client(lambda ns, obs: np.zeros(6), clock=True)
+    bridge = procs.start(bridge_cmd(15, seed=3, pause_step_count=3), "bridge")
+    me.spin_until(lambda: sum(e["event"] == "end" for e in me.events) >= 2, 30, "two episodes")
+    # pause: the clock stops; step_once advances exactly pause_step_count steps
+    assert call(me, SetBool, T.SRV_PAUSE, SetBool.Request(data=True)).success
+    me.spin_until(lambda: me.status.get("state") == "paused", 5, "paused status")
+    wait_for(lambda: not me.pump(0.3), 5, what="the loop to go quiet")
+    n = len(me.steps)
+    r = call(me, Trigger, T.SRV_STEP, Trigger.Request())
+    assert r.success and "3 step" in r.message
+    me.spin_until(lambda: len(me.steps) >= n + 3, 5, "three steps")
+    me.pump(0.3)
+    assert len(me.steps) == n + 3
+    assert call(me, SetBool, T.SRV_PAUSE, SetBool.Request(data=False)).success
+    # reset mid-episode with a chosen seed: set `seed`, then call reset
+    params = AsyncParameterClient(me, "sim_bridge")
+    assert params.wait_for_services(5)
+    fut = params.set_parameters([Parameter("seed", value=42)])
+    me.executor_.spin_until_future_complete(fut, timeout_sec=5)
+    assert fut.result().results[0].successful
+    r = call(me, Trigger, T.SRV_RESET, Trigger.Request())
+    assert r.success and "seed 42" in r.message
+    me.spin_until(lambda: any(e.get("seed") == 42 for e in me.events), 10, "the episode seeded 42")
+    assert any(e["event"] == "end" and e["reason"] == "reset" for e in me.events)
+    # bad values are refused with the reason; good ones announced on /qmlp/perturbations
+    fut = params.set_parameters([Parameter("drop_prob", value=1.5)])
+    me.executor_.spin_until_future_complete(fut, timeout_sec=5)
+    res = fut.result().results[0]
+    assert not res.successful and "drop_prob must be in [0, 1], got 1.5" in res.reason
+    fut = params.set_parameters([Parameter("obs_noise", value=0.01)])
+    me.executor_.spin_until_future_complete(fut, timeout_sec=5)
+    assert fut.result().results[0].successful
+    me.spin_until(lambda: me.perturbations and me.perturbations[-1]["obs_noise"] == 0.01, 5, "perturbations")
+    me.spin_until(lambda: sum(e["event"] == "end" for e in me.events) >= 4, 30, "more episodes")
+    # SIGINT: exit 0 with a last status
+    bridge.signal(signal.SIGINT)
+    assert bridge.wait(15) == 0, bridge.output()[-2000:]
+    me.spin_until(lambda: me.status.get("state") == "stopped", 5, "the last status")
+    clock = np.array(me.clock_ns)
+    assert np.all(np.diff(clock) > 0), "the clock went backwards or stood still"
+    assert len(clock) >= 4 * 16
+    assert np.all(np.diff(me.obs_stamps) > 0)
+    assert me.status["interrupted"] == 1
+
+
+# --- latency, drops over DDS ---------------------------------------------------------------------
+@pytest.mark.timeout(60)
+def test_latency_and_drops_over_dds(procs, client):
+    rng = np.random.default_rng(0)
+    sent = {}
+
+    def answer(ns, obs):
+        sent[ns] = rng.uniform(-1, 1, 6)
+        return sent[ns]
+
+    me = client(answer)
+    n_steps = 400
+    bridge = procs.start(bridge_cmd(n_steps, seed=2, episodes=1, obs_latency_steps=2, action_latency_ms=150.0,
+                                    drop_prob=0.2, perturb_seed=9), "bridge")
+    me.spin_until(lambda: me.status.get("state") == "done", 40, "the bridge to finish")
+    finished(bridge)
+    st, p = me.status, me.perturbations[-1]
+    assert (p["obs_latency_steps"], p["action_latency_steps"], p["drop_prob"]) == (2, 3, 0.2)
+    # drops: every observation not received was dropped, at the configured rate
+    total = n_steps + 1
+    assert st["dropped"] == total - len(me.obs_stamps)
+    sigma = math.sqrt(0.2 * 0.8 / total)
+    assert abs(st["dropped"] / total - 0.2) < 4 * sigma, st
+    start = me.events[0]["stamp"] * 1e9
+    steps, applied = np.array(me.steps), np.array(me.applied)
+    stamps = steps[:, T.STEP_FIELDS.index("action_stamp")]
+    # action latency 3: the action applied at step k answers observation k - 1 - 3 (unless
+    # that one was dropped, and the one held before it is applied); it is the action sent
+    received = set(me.obs_stamps)
+    checked = 0
+    for k in range(1, n_steps + 1):
+        s = stamps[k - 1]
+        if k <= 3:
+            assert math.isnan(s)  # the latency line still holds the safe action
+            continue
+        expected = int(round(start + (k - 4) * DT_NS))
+        if expected in received:
+            assert int(round(s * 1e9)) == expected
+            np.testing.assert_array_equal(applied[k - 1], sent[expected])
+            checked += 1
+    assert checked > 250
+    # observation latency 2: the observation with index j is the env's after step j - 2
+    env = gym.make(ENV, max_episode_steps=n_steps)
+    ref = [env.reset(seed=2)[0]]
+    ref += [env.step(a)[0] for a in applied]
+    env.close()
+    for ns, o in zip(me.obs_stamps, me.obs, strict=True):
+        j = int(round((ns - start) / DT_NS))
+        np.testing.assert_array_equal(o, ref[max(j - 2, 0)])
+
+
+# --- start-up errors -------------------------------------------------------------------------------
+@pytest.mark.timeout(60)
+def test_bad_start_exits_2_with_the_reason(procs):
+    bad = procs.start(bridge_cmd(10, drop_prob=3.0, rate_factor="fast"), "bad")
+    assert bad.wait(30) == 2
+    out = bad.output()
+    assert "drop_prob must be in [0, 1], got 3" in out or "rate_factor must be a number" in out, out
+    env = procs.start(qmlp_cmd("bridge", "--env", "HalfCheeta-v5"), "env")
+    assert env.wait(30) == 2 and "did you mean HalfCheetah" in env.output()
