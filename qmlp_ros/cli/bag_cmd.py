@@ -116,16 +116,40 @@ def run_recover(args: argparse.Namespace) -> int:
 
 
 def run_analyze(args: argparse.Namespace) -> int:
+    from qmlp_ros.bag.analysis import analyze, render
+    from qmlp_ros.bag.reader import BagError
+
     try:
-        from qmlp_ros.bag import analysis
-    except ModuleNotFoundError as e:
-        raise CLIError(f"bag analysis is not available in this build ({e})") from None
-    return analysis.cli_analyze(args)
+        a = analyze(args.bag)
+    except BagError as e:
+        raise CLIError(str(e)) from None
+    written = []
+    if args.plot:
+        from qmlp_ros.bag.plots import write_plots
+
+        try:
+            written = write_plots(a, args.plot)
+        except OSError as e:
+            raise CLIError(f"cannot write plots into {args.plot}: {e}; choose a writable --plot DIR") from None
+    if args.json:
+        print_json(a.to_dict() | ({"plots": [str(p) for p in written]} if args.plot else {}))
+        return 0
+    print(render(a))
+    if args.plot:
+        print(f"plots:    {', '.join(str(p) for p in written) or 'none (nothing to plot)'}")
+    return 0
 
 
 def run_compare(args: argparse.Namespace) -> int:
+    from qmlp_ros.bag.analysis import analyze, compare, render_compare
+    from qmlp_ros.bag.reader import BagError
+
     try:
-        from qmlp_ros.bag import analysis
-    except ModuleNotFoundError as e:
-        raise CLIError(f"bag comparison is not available in this build ({e})") from None
-    return analysis.cli_compare(args)
+        c = compare(analyze(args.a), analyze(args.b))
+    except BagError as e:
+        raise CLIError(str(e)) from None
+    if args.json:
+        print_json(c)
+    else:
+        print(render_compare(c))
+    return 0
