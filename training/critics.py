@@ -25,9 +25,8 @@ from torch import Tensor
 class FlatParams:
     """Named tensors that are views into one flat `data` tensor, with a flat `grad` beside it.
 
-    `p[name]` is the parameter (a view of `data`); `g[name]` its gradient (a view of `grad`).
-    `leaves(names)` gives autograd leaves aliasing `data` whose `.grad` are the views of
-    `grad`, so `backward` accumulates straight into the flat gradient.
+    `p[name]` is the parameter (a view of `data`); `g[name]` its gradient (a view of `grad`),
+    which the hand-written backward passes write in full (out=), so it is never zeroed.
     """
 
     def __init__(self, shapes: dict[str, tuple[int, ...]], per_seed: int = 1) -> None:
@@ -53,14 +52,6 @@ class FlatParams:
             n = math.prod(shape)
             out[name] = flat[o : o + n].view(shape)
             o += n
-        return out
-
-    def leaves(self) -> dict[str, Tensor]:
-        out = {}
-        for name, v in self.p.items():
-            leaf = v.detach().requires_grad_(True)
-            leaf.grad = self.g[name]
-            out[name] = leaf
         return out
 
     def clone(self) -> FlatParams:
@@ -160,9 +151,9 @@ class StackedCritics:
 
         Returns Q and the activations the backward needs.
         """
-        h1 = torch.baddbmm(p["b0"], x, p["W0"]).relu_()
-        h2 = torch.baddbmm(p["b1"], h1, p["W1"]).relu_()
-        return torch.baddbmm(p["b2"], h2, p["W2"]), (x, h1, h2)
+        h1 = torch.bmm(x, p["W0"]).add_(p["b0"]).relu_()
+        h2 = torch.bmm(h1, p["W1"]).add_(p["b1"]).relu_()
+        return torch.bmm(h2, p["W2"]).add_(p["b2"]), (x, h1, h2)
 
     @staticmethod
     def backward(p: dict[str, Tensor], saved: tuple[Tensor, Tensor, Tensor], dq: Tensor,

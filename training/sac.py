@@ -53,7 +53,8 @@ class SAC(StackedAgent):
         actor, pc = self.actor, self.critic.flat.p
         alpha = self.log_alpha.exp().view(K, 1, 1)
         # --- critic: y = r + gamma (1 - terminal) (min_i Q'_i(s', a') - alpha log pi(a'|s')) ---
-        next_a, next_logp = actor.sample(actor.flat.p, b.next_obs, self.randn(B))
+        pa = actor.flat.p
+        next_a, next_logp, _ = actor.sample(pa, b.next_obs, self.randn(B))
         q_next, _ = Q.forward(self.critic_target.p, critic_input(b.next_obs, next_a, 2))
         y = b.reward + b.not_done * cfg.gamma * (q_next.view(K, 2, B, 1).amin(1) - alpha * next_logp)
         q, saved = Q.forward(pc, critic_input(b.obs, b.action, 2))
@@ -62,19 +63,17 @@ class SAC(StackedAgent):
         Q.backward(pc, saved, diff.mul_(2.0 / B).view(2 * K, B, 1), self.critic.flat.g)
         self.critic_opt.step()
         # --- actor: minimise alpha log pi(a|s) - min_i Q_i(s, a), a ~ pi(.|s) reparameterised ---
-        self.actor.flat.grad.zero_()
-        a, logp = actor.sample(self.actor_leaves, b.obs, self.randn(B))
-        q, saved = Q.forward(pc, critic_input(b.obs, a.detach(), 2))
+        a, logp, a_saved = actor.sample(pa, b.obs, self.randn(B))
+        q, saved = Q.forward(pc, critic_input(b.obs, a, 2))
         q = q.view(K, 2, B, 1)
         q_min = q.amin(1, keepdim=True)
         is_min = (q == q_min).float()  # amin's gradient: shared evenly between tied critics
         dq = is_min.div_(is_min.sum(1, keepdim=True)).mul_(-1.0 / B)
         dx = Q.backward(pc, saved, dq.view(2 * K, B, 1), None, need_input_grad=True)
         da = dx[..., self.obs_dim:].reshape(K, 2, B, self.act_dim).sum(1)
-        torch.autograd.backward([logp, a], [alpha.expand_as(logp) / B, da])
+        actor.backward_sample(pa, a_saved, alpha / B, da, actor.flat.g)
         self.actor_opt.step()
         # --- temperature: alpha tracks the target entropy; d/dlog_alpha of -log_alpha (log pi + H) ---
-        logp = logp.detach()
         torch.mean(logp + self.target_entropy, dim=(1, 2), out=self.alpha_flat.g["log_alpha"]).neg_()
         self.alpha_opt.step()
         # --- targets ---

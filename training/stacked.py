@@ -91,33 +91,89 @@ class StackedActor:
         out["action_scale"], out["action_offset"] = self.scale.clone(), self.offset.clone()
         return out
 
-    # --- forward (torch; autograd flows through `p` if its tensors require grad) -------------
-    def pre_tanh(self, p: dict[str, Tensor], x: Tensor) -> Tensor:
-        """Every head's value before tanh, heads side by side: (K, B, heads * act_dim)."""
+    # --- forward and backward (torch, by hand: no autograd) ----------------------------------
+    def pre_tanh(self, p: dict[str, Tensor], x: Tensor) -> tuple[Tensor, tuple]:
+        """Every head's value before tanh, heads side by side: (K, B, heads * act_dim); and what backward needs."""
         u = torch.bmm(x, p["Win"])
-        z = torch.relu(u[..., : self.c_a] + p["b1"])
-        z = torch.relu(torch.baddbmm(p["b2"], z, p["W2"]))
-        pre = torch.baddbmm(p["bh"], z, p["Wh"])
+        z1 = torch.add(u[..., : self.c_a], p["b1"]).relu_()
+        z2 = torch.bmm(z1, p["W2"]).add_(p["b2"]).relu_()
+        pre = torch.bmm(z2, p["Wh"]).add_(p["bh"])
+        q = None
         if self.quad:
             q = u[..., self.c_a : self.c_b] * u[..., self.c_b : self.c_l]
-            pre = torch.baddbmm(pre, q, p["Ww"]) + p["bw"]
+            pre.baddbmm_(q, p["Ww"]).add_(p["bw"])
         if self.lin:
-            pre = pre + u[..., self.c_l :] + p["bL"]
-        return pre
+            pre.add_(u[..., self.c_l :]).add_(p["bL"])
+        return pre, (x, u, z1, z2, q)
+
+    def backward(self, p: dict[str, Tensor], saved: tuple, dpre: Tensor, g: dict[str, Tensor]) -> None:
+        """Gradients of the loss w.r.t. every parameter, given dL/dpre (K, B, heads * act), written into `g`.
+
+        ReLU's derivative as autograd takes it: 1 where the output is > 0, else 0.
+        """
+        x, u, z1, z2, q = saved
+        torch.sum(dpre, 1, keepdim=True, out=g["bh"])
+        torch.bmm(z2.transpose(1, 2), dpre, out=g["Wh"])
+        du = torch.empty_like(u)
+        if self.quad:
+            g["bw"].copy_(g["bh"])
+            torch.bmm(q.transpose(1, 2), dpre, out=g["Ww"])
+            dq = torch.bmm(dpre, p["Ww"].transpose(1, 2))
+            torch.mul(dq, u[..., self.c_b : self.c_l], out=du[..., self.c_a : self.c_b])  # d(Ax * Bx)/d(Ax)
+            torch.mul(dq, u[..., self.c_a : self.c_b], out=du[..., self.c_b : self.c_l])
+        if self.lin:
+            g["bL"].copy_(g["bh"])
+            du[..., self.c_l :].copy_(dpre)
+        dz2 = torch.ops.aten.threshold_backward(torch.bmm(dpre, p["Wh"].transpose(1, 2)), z2, 0)
+        torch.bmm(z1.transpose(1, 2), dz2, out=g["W2"])
+        torch.sum(dz2, 1, keepdim=True, out=g["b2"])
+        dz1 = du[..., : self.c_a]
+        torch.ops.aten.threshold_backward.grad_input(torch.bmm(dz2, p["W2"].transpose(1, 2)), z1, 0, grad_input=dz1)
+        torch.sum(dz1, 1, keepdim=True, out=g["b1"])
+        torch.bmm(x.transpose(1, 2), du, out=g["Win"])
 
     def forward(self, p: dict[str, Tensor], x: Tensor) -> Tensor:
         """The deterministic action scale * tanh(mu) + offset: (K, B, act_dim)."""
-        return self.scale * torch.tanh(self.pre_tanh(p, x)) + self.offset
+        return torch.tanh(self.pre_tanh(p, x)[0]).mul_(self.scale).add_(self.offset)
 
-    def sample(self, p: dict[str, Tensor], x: Tensor, eps: Tensor) -> tuple[Tensor, Tensor]:
-        """SAC's reparameterised sample (as Actor.sample): (action (K, B, act), log_prob (K, B, 1))."""
+    def forward_train(self, p: dict[str, Tensor], x: Tensor) -> tuple[Tensor, tuple]:
+        """TD3's deterministic action and what `backward_action` needs."""
+        pre, saved = self.pre_tanh(p, x)
+        y = torch.tanh(pre)
+        return y * self.scale + self.offset, (saved, y)
+
+    def backward_action(self, p: dict[str, Tensor], saved: tuple, da: Tensor, g: dict[str, Tensor]) -> None:
+        """Gradients given dL/da of forward_train's action: through a = scale tanh(pre) + offset."""
+        inner, y = saved
+        self.backward(p, inner, da * self.scale * (1 - y * y), g)
+
+    def sample(self, p: dict[str, Tensor], x: Tensor, eps: Tensor) -> tuple[Tensor, Tensor, tuple]:
+        """SAC's reparameterised sample (as Actor.sample): action (K, B, act), log_prob (K, B, 1), and what
+        `backward_sample` needs."""
         act = self.spec.act_dim
-        pre = self.pre_tanh(p, x)
-        mean, log_std = pre[..., :act], pre[..., act:].clamp(LOG_STD_MIN, LOG_STD_MAX)
-        y = torch.tanh(mean + log_std.exp() * eps)
+        pre, inner = self.pre_tanh(p, x)
+        mean, log_std_raw = pre[..., :act], pre[..., act:]
+        log_std = log_std_raw.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        std = log_std.exp()
+        y = torch.tanh(mean + std * eps)
         log_prob = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1, keepdim=True)
-        log_prob = log_prob - torch.log(self.scale * (1 - y.pow(2)) + 1e-6).sum(-1, keepdim=True)
-        return self.scale * y + self.offset, log_prob
+        jac = self.scale * (1 - y.pow(2)) + 1e-6
+        log_prob = log_prob - torch.log(jac).sum(-1, keepdim=True)
+        return self.scale * y + self.offset, log_prob, (inner, pre, std, eps, y, jac)
+
+    def backward_sample(self, p: dict[str, Tensor], saved: tuple, c: Tensor, da: Tensor,
+                        g: dict[str, Tensor]) -> None:
+        """Gradients of L = sum(c * log_prob) + sum(da * action) w.r.t. the parameters (c: (K, 1, 1))."""
+        act = self.spec.act_dim
+        inner, pre, std, eps, y, jac = saved
+        # d/dy: the action's scale * y, and -log(scale (1 - y^2) + 1e-6) in log_prob
+        du = (da * self.scale + c * (2 * self.scale) * y / jac) * (1 - y * y)  # through tanh
+        dpre = torch.empty_like(pre)
+        dpre[..., :act] = du  # d/dmean
+        ls = pre[..., act:]
+        in_range = (ls >= LOG_STD_MIN) & (ls <= LOG_STD_MAX)  # clamp's derivative, as autograd's
+        dpre[..., act:] = (du * eps * std - c) * in_range  # u = mean + exp(log_std) eps; -log_std in log_prob
+        self.backward(p, inner, dpre, g)
 
     # --- acting: numpy on views of the same weights (no torch dispatch per env step) ---------
     def pre_tanh_np(self, x: np.ndarray) -> np.ndarray:
@@ -162,7 +218,6 @@ class StackedAgent:
                 self.critic.set_member(2 * k + j, critic_init(spec.obs_dim, spec.act_dim, cfg.critic_hidden,
                                                               self.critic_init))
         self.critic_target = self.critic.flat.clone()
-        self.actor_leaves = self.actor.flat.leaves()
         self.actor_opt = Adam(self.actor.flat, cfg.actor_lr)
         self.critic_opt = Adam(self.critic.flat, cfg.critic_lr)
         self.obs_dim, self.act_dim = spec.obs_dim, spec.act_dim

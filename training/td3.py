@@ -61,13 +61,13 @@ class TD3(StackedAgent):
         self.last["critic_loss"] = critic_loss
         if self.updates % cfg.policy_delay:
             return
-        # --- actor: maximise Q1(s, pi(s)); autograd through the actor, the critic by hand ---
-        self.actor.flat.grad.zero_()
-        a = actor.forward(self.actor_leaves, b.obs)
+        # --- actor: maximise Q1(s, pi(s)); backpropagate through Q1 to the action, then the actor ---
+        pa = actor.flat.p
+        a, a_saved = actor.forward_train(pa, b.obs)
         q1p = members(pc, slice(0, None, 2))  # the first critic of every seed
-        q1, saved = Q.forward(q1p, critic_input(b.obs, a.detach(), 1))
+        q1, saved = Q.forward(q1p, critic_input(b.obs, a, 1))
         dx = Q.backward(q1p, saved, torch.full_like(q1, -1.0 / B), None, need_input_grad=True)
-        a.backward(dx[..., self.obs_dim:])  # into the actor's flat gradient
+        actor.backward_action(pa, a_saved, dx[..., self.obs_dim:], actor.flat.g)
         self.actor_opt.step()
         self.last["actor_loss"] = -q1.mean(dim=(1, 2))
         # --- targets ---

@@ -1,0 +1,300 @@
+"""Training speed: this project's TD3 and SAC against Stable-Baselines3's, measured side by side.
+
+A benchmark, not a test. Every measurement runs in its own subprocess (so peak RSS is per
+run), one at a time, alternating between the implementations in each repeat; the table
+gives medians over the repeats. Same hyperparameters on both sides: HalfCheetah-v5, batch
+100, 256-256 critics, Adam lr 3e-4, 1 gradient update per env step, buffer 1M, tau 0.005,
+gamma 0.99 (TD3: policy delay 2, target noise 0.2 clipped at 0.5, exploration N(0, 0.1);
+SAC: automatic entropy tuning from alpha 1, target entropy -|A|). The actor is the 256-256
+MLP on both sides (SB3's MlpPolicy); this project's Q-MLP actor (paper preset) is an extra row.
+Both start with `--warmup` steps of uniform-random actions (learning starts there) and are
+then timed over `--steps` env steps: the whole loop (act, env step, store, sample, update),
+no evaluation. torch runs on 1 thread on both sides (2 threads are slower on this machine).
+
+Seed-batched training (`--seeds K`, default 5) is compared with separate runs on both cores:
+  separate: two single-seed processes at once, aggregate = sum of their steps/s (the steady
+            state of running K runs two at a time, without the tail of a last lone run);
+  batched:  the K seeds split over two processes at once (e.g. 3 + 2), aggregate = sum of
+            seeds x steps/s.
+and on one core: one batched process of K seeds against one single-seed process, alone.
+
+Also: peak RSS of a run whose 1M-transition buffer is full (every page touched), and the
+bytes of a full 1M buffer for each paper env.
+
+    .venv/bin/python benchmarks/train_speed.py                       # the full run (~15 min)
+    .venv/bin/python benchmarks/train_speed.py --steps 2000 --repeats 1   # a quick look (~3 min)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+ENV = "HalfCheetah-v5"
+PAPER_ENV_DIMS = {"Ant-v5": (105, 8), "HalfCheetah-v5": (17, 6), "Hopper-v5": (11, 3), "Humanoid-v5": (348, 17),
+                  "Walker2d-v5": (17, 6), "BipedalWalker-v3": (24, 4)}
+
+
+def buffer_bytes(obs_dim: int, act_dim: int, n: int = 1_000_000) -> int:
+    """float32 obs, action, reward, next_obs, not_done per transition."""
+    return n * 4 * (2 * obs_dim + act_dim + 2)
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+
+
+# --- workers (each runs in a subprocess of its own) ----------------------------------------
+def ours_config(algo: str, actor: str, warmup: int, steps: int, buffer: int):
+    from policies.presets import paper_preset
+    from training.config import TrainConfig
+
+    extra = {}
+    if actor == "qmlp":
+        hidden, kappa, init = paper_preset(ENV, algo, actor)
+        extra = {"hidden": hidden, "kappa": kappa, "init": init}
+    return TrainConfig(env=ENV, algo=algo, actor=actor, steps=warmup + steps, start_steps=warmup,
+                       learning_starts=warmup, eval_every=1000, eval_episodes=1, checkpoint_every=10**9,
+                       buffer_size=buffer, threads=1, **extra)
+
+
+def timed_window(marks: list[tuple[int, float]], warmup: int, steps: int) -> float:
+    d = dict(marks)
+    return steps / (d[warmup + steps] - d[warmup])
+
+
+def worker_ours(a) -> dict:
+    import tempfile
+
+    from training.loop import Trainer
+
+    cfg = ours_config(a.algo, a.actor, a.warmup, a.steps, a.buffer)
+
+    class Timed(Trainer):
+        marks: list[tuple[int, float]] = []
+
+        def _evaluate(self) -> None:  # no evaluation: only note the time at every eval_every steps
+            self.marks.append((self.t, time.perf_counter()))
+
+    with tempfile.TemporaryDirectory() as d:
+        tr = Timed(cfg, d, progress_bar=False, log=lambda *x, **k: None)
+        if a.fill_buffer:  # a full buffer: every page written, as after 1M steps
+            for v in tr.buffer.np.values():
+                v.fill(0.5)
+            tr.buffer.total = cfg.buffer_size
+            tr.buffer.saved = [cfg.buffer_size]
+        tr.run()
+        return {"steps_per_s": timed_window(tr.marks, a.warmup, a.steps), "peak_rss_mb": peak_rss_mb()}
+
+
+def worker_batched(a) -> dict:
+    import tempfile
+
+    from training.batched import BatchedTrainer
+
+    cfg = ours_config(a.algo, a.actor, a.warmup, a.steps, a.buffer)
+
+    class Timed(BatchedTrainer):
+        marks: list[tuple[int, float]] = []
+
+        def _evaluate(self) -> None:
+            self.marks.append((self.t, time.perf_counter()))
+
+    seeds = list(range(a.first_seed, a.first_seed + a.k))
+    with tempfile.TemporaryDirectory() as d:
+        Timed(cfg, seeds, [Path(d) / f"s{s}" for s in seeds], log=lambda *x, **k: None).run()
+        per_seed = timed_window(Timed.marks, a.warmup, a.steps)
+        return {"steps_per_s": per_seed * a.k, "per_seed": per_seed, "peak_rss_mb": peak_rss_mb()}
+
+
+def worker_sb3(a) -> dict:
+    import warnings
+
+    import gymnasium as gym
+    import numpy as np
+    import torch
+    from stable_baselines3 import SAC, TD3
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    torch.set_num_threads(1)
+    warnings.simplefilter("ignore")
+    env = gym.make(ENV)
+    common = dict(learning_rate=3e-4, buffer_size=a.buffer, learning_starts=a.warmup, batch_size=100, tau=0.005,
+                  gamma=0.99, train_freq=1, gradient_steps=1, seed=0, verbose=0, device="cpu",
+                  policy_kwargs=dict(net_arch=dict(pi=[256, 256], qf=[256, 256])))
+    if a.algo == "td3":
+        n = env.action_space.shape[0]
+        model = TD3("MlpPolicy", env, policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5,
+                    action_noise=NormalActionNoise(np.zeros(n), 0.1 * np.ones(n)), **common)
+    else:
+        model = SAC("MlpPolicy", env, ent_coef="auto_1.0", target_entropy="auto", **common)
+    marks: list[tuple[int, float]] = []
+
+    class Mark(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps in (a.warmup, a.warmup + a.steps):
+                marks.append((self.num_timesteps, time.perf_counter()))
+            return True
+
+    model.learn(total_timesteps=a.warmup + a.steps, callback=Mark())
+    return {"steps_per_s": timed_window(marks, a.warmup, a.steps), "peak_rss_mb": peak_rss_mb()}
+
+
+def worker_alloc(a) -> dict:
+    """Allocate and touch a full buffer of the given dims (as training.buffer lays it out)."""
+    import numpy as np
+    import torch
+
+    from training.buffer import ReplayBuffer
+
+    b = ReplayBuffer(a.obs_dim, a.act_dim, a.buffer, torch.Generator())
+    for v in b.np.values():
+        v.fill(0.5)
+    return {"bytes": sum(v.nbytes for v in b.np.values()), "peak_rss_mb": peak_rss_mb(), "dtype": str(np.float32)}
+
+
+WORKERS = {"ours": worker_ours, "batched": worker_batched, "sb3": worker_sb3, "alloc": worker_alloc}
+
+
+# --- the driver ----------------------------------------------------------------------------
+def spawn(kind: str, **kw) -> subprocess.Popen:
+    args = [sys.executable, __file__, "--worker", kind]
+    for k, v in kw.items():
+        if v is True:
+            args.append(f"--{k.replace('_', '-')}")
+        elif v is not False and v is not None:
+            args += [f"--{k.replace('_', '-')}", str(v)]
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT, text=True)
+
+
+def collect(p: subprocess.Popen) -> dict:
+    out, err = p.communicate()
+    if p.returncode != 0:
+        raise RuntimeError(f"worker {p.args[3:]} failed ({p.returncode}):\n{err[-3000:]}")
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def run_one(kind: str, **kw) -> dict:
+    return collect(spawn(kind, **kw))
+
+
+def run_together(specs: list[tuple[str, dict]]) -> list[dict]:
+    procs = [spawn(kind, **kw) for kind, kw in specs]
+    return [collect(p) for p in procs]
+
+
+def med(xs: list[float]) -> float:
+    return statistics.median(xs)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=5000, help="timed env steps after the warm-up (multiple of 1000)")
+    ap.add_argument("--warmup", type=int, default=1000, help="random-action steps before learning (multiple of 1000)")
+    ap.add_argument("--repeats", type=int, default=3, help="alternating repeats; the table shows medians")
+    ap.add_argument("--seeds", type=int, default=5, help="K, the seeds of the seed-batched comparison (0: skip)")
+    ap.add_argument("--algos", default="td3,sac")
+    ap.add_argument("--no-qmlp", action="store_true", help="skip the extra Q-MLP rows")
+    ap.add_argument("--no-memory", action="store_true", help="skip the full-buffer RSS runs")
+    # worker arguments
+    ap.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
+    ap.add_argument("--algo", default="td3", help=argparse.SUPPRESS)
+    ap.add_argument("--actor", default="mlp", help=argparse.SUPPRESS)
+    ap.add_argument("--buffer", type=int, default=1_000_000, help=argparse.SUPPRESS)
+    ap.add_argument("--k", type=int, default=1, help=argparse.SUPPRESS)
+    ap.add_argument("--first-seed", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--fill-buffer", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--obs-dim", type=int, default=17, help=argparse.SUPPRESS)
+    ap.add_argument("--act-dim", type=int, default=6, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.worker:
+        print(json.dumps(WORKERS[a.worker](a)))
+        return 0
+    if a.steps % 1000 or a.warmup % 1000 or a.warmup < 1000:
+        ap.error("--steps and --warmup must be multiples of 1000 (and --warmup >= 1000)")
+
+    load = os.getloadavg()
+    print(f"# train_speed: {ENV}, {a.warmup} warm-up + {a.steps} timed steps, {a.repeats} repeats, "
+          f"load average at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, {os.cpu_count()} CPUs", flush=True)
+    algos = a.algos.split(",")
+    rows: dict[str, list[dict]] = {}
+    common = dict(warmup=a.warmup, steps=a.steps)
+    for rep in range(a.repeats):
+        for algo in algos:
+            order = [("ours", "mlp"), ("sb3", "mlp")] + ([] if a.no_qmlp else [("ours", "qmlp")])
+            if rep % 2:
+                order.reverse()
+            for kind, actor in order:
+                key = f"{algo} {kind} {actor}"
+                r = run_one(kind, algo=algo, actor=actor, **common)
+                rows.setdefault(key, []).append(r)
+                print(f"  repeat {rep + 1}  {key:18s} {r['steps_per_s']:7.1f} steps/s  peak RSS "
+                      f"{r['peak_rss_mb']:6.0f} MB", flush=True)
+
+    print("\n## this project vs Stable-Baselines3 (steps/s, median; ratio of medians)")
+    print("| algo | actor | this project | SB3 (MLP) | ratio | peak RSS ours / SB3 (MB) |")
+    print("|---|---|---|---|---|---|")
+    for algo in algos:
+        sb3 = med([r["steps_per_s"] for r in rows[f"{algo} sb3 mlp"]])
+        sb3_rss = med([r["peak_rss_mb"] for r in rows[f"{algo} sb3 mlp"]])
+        for actor in ["mlp"] + ([] if a.no_qmlp else ["qmlp"]):
+            ours = med([r["steps_per_s"] for r in rows[f"{algo} ours {actor}"]])
+            rss = med([r["peak_rss_mb"] for r in rows[f"{algo} ours {actor}"]])
+            print(f"| {algo} | {actor} | {ours:.1f} | {sb3:.1f} | {ours / sb3:.2f}x | {rss:.0f} / {sb3_rss:.0f} |")
+
+    if a.seeds:
+        K = a.seeds
+        split = [(K + 1) // 2, K // 2] if K > 1 else [1]
+        print(f"\n## seed-batched, {K} seeds, TD3 Q-MLP (paper preset), aggregate env steps/s, median")
+        res: dict[str, list[float]] = {}
+        for rep in range(a.repeats):
+            ks = dict(algo="td3", actor="qmlp", **common)
+            two_sep = run_together([("ours", ks), ("ours", ks)])
+            two_bat = run_together([("batched", dict(ks, k=split[0], first_seed=0))]
+                                   + ([("batched", dict(ks, k=split[1], first_seed=split[0]))] if K > 1 else []))
+            one_sep = run_one("ours", **ks)
+            one_bat = run_one("batched", k=K, **ks)
+            got = {"2 cores: separate runs, 2 at a time": sum(r["steps_per_s"] for r in two_sep),
+                   f"2 cores: batched, {' + '.join(map(str, split))} seeds in 2 processes":
+                       sum(r["steps_per_s"] for r in two_bat),
+                   "1 core: one separate run": one_sep["steps_per_s"],
+                   f"1 core: batched, {K} seeds in 1 process": one_bat["steps_per_s"]}
+            for k, v in got.items():
+                res.setdefault(k, []).append(v)
+            print(f"  repeat {rep + 1}  " + "  ".join(f"{v:7.1f}" for v in got.values())
+                  + f"   (batched K={K} peak RSS {one_bat['peak_rss_mb']:.0f} MB)", flush=True)
+        names = list(res)
+        print("| setting | aggregate steps/s |\n|---|---|")
+        for n in names:
+            print(f"| {n} | {med(res[n]):.1f} |")
+        print(f"ratio batched / separate: 2 cores {med(res[names[1]]) / med(res[names[0]]):.2f}x, "
+              f"1 core {med(res[names[3]]) / med(res[names[2]]):.2f}x")
+
+    if not a.no_memory:
+        print("\n## memory: full 1M-transition buffer")
+        full = run_one("ours", algo="td3", actor="qmlp", fill_buffer=True, warmup=1000, steps=1000)
+        print(f"HalfCheetah-v5 TD3 Q-MLP run with its 1M buffer full: peak RSS {full['peak_rss_mb']:.0f} MB "
+              f"(buffer {buffer_bytes(17, 6) / 1e6:.0f} MB)")
+        hum = run_one("alloc", obs_dim=348, act_dim=17)
+        print(f"Humanoid-v5 (obs 348, act 17) 1M buffer allocated and touched: {hum['bytes'] / 1e9:.2f} GB, "
+              f"process peak RSS {hum['peak_rss_mb']:.0f} MB")
+        print("| env | obs | act | 1M-transition buffer |\n|---|---|---|---|")
+        for env, (o, ac) in PAPER_ENV_DIMS.items():
+            print(f"| {env} | {o} | {ac} | {buffer_bytes(o, ac) / 1e9:.2f} GB |")
+    load = os.getloadavg()
+    print(f"\n# load average at end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
