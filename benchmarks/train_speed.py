@@ -87,8 +87,7 @@ def worker_ours(a) -> dict:
     with tempfile.TemporaryDirectory() as d:
         tr = Timed(cfg, d, progress_bar=False, log=lambda *x, **k: None)
         if a.fill_buffer:  # a full buffer: every page written, as after 1M steps
-            for v in tr.buffer.np.values():
-                v.fill(0.5)
+            tr.buffer.rows.fill(0.5)
             tr.buffer.total = cfg.buffer_size
             tr.buffer.saved = [cfg.buffer_size]
         tr.run()
@@ -157,9 +156,8 @@ def worker_alloc(a) -> dict:
     from training.buffer import ReplayBuffer
 
     b = ReplayBuffer(a.obs_dim, a.act_dim, a.buffer, torch.Generator())
-    for v in b.np.values():
-        v.fill(0.5)
-    return {"bytes": sum(v.nbytes for v in b.np.values()), "peak_rss_mb": peak_rss_mb(), "dtype": str(np.float32)}
+    b.rows.fill(0.5)
+    return {"bytes": b.rows.nbytes, "peak_rss_mb": peak_rss_mb(), "dtype": str(np.float32)}
 
 
 WORKERS = {"ours": worker_ours, "batched": worker_batched, "sb3": worker_sb3, "alloc": worker_alloc}

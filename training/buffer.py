@@ -2,8 +2,9 @@
 
 It holds K seeds' buffers side by side (K = 1 for a single run), each sampled with its own
 torch.Generator, so that a seed-batched run's batches are (K, B, ...) and each seed's
-draws are those of a run of its own. Storage is numpy (adding one transition is a few array writes, no torch dispatch); the
-torch tensors are views of the same memory, so a sampled batch is one index_select per field.
+draws are those of a run of its own. Storage is numpy (adding one transition is a few
+array writes, no torch dispatch); a torch tensor views the same memory, and a transition is
+one row, so a sampled batch is one index_select.
 For checkpoints, the buffer is an append-only log of transitions numbered 0, 1, 2, ... ;
 slot = number mod capacity. `save_new` writes only the transitions added since the last
 save, as segment files, so a checkpoint costs O(new data), not O(buffer).
@@ -37,9 +38,17 @@ class ReplayBuffer:
         self.generators = [generators] if isinstance(generators, torch.Generator) else list(generators)
         self.K = len(self.generators)
         widths = {"obs": obs_dim, "action": act_dim, "reward": 1, "next_obs": obs_dim, "not_done": 1}
-        # np.zeros maps untouched pages lazily: memory grows as the buffer fills
-        self.np = {k: np.zeros((self.K, self.capacity, w), np.float32) for k, w in widths.items()}
-        self.t = {k: torch.from_numpy(v).view(self.K * self.capacity, v.shape[-1]) for k, v in self.np.items()}
+        # One row per transition, the fields side by side, so a batch is a single index_select.
+        # np.zeros maps untouched pages lazily: memory grows as the buffer fills.
+        self.rows = np.zeros((self.K, self.capacity, sum(widths.values())), np.float32)
+        self.np: dict[str, np.ndarray] = {}
+        self.cols: dict[str, slice] = {}
+        c = 0
+        for k, w in widths.items():
+            self.cols[k] = slice(c, c + w)
+            self.np[k] = self.rows[:, :, c : c + w]  # a view
+            c += w
+        self._rows_t = torch.from_numpy(self.rows).view(self.K * self.capacity, c)
         self._offsets = torch.arange(self.K).mul_(self.capacity).unsqueeze_(1)
         self.total = 0
         """transitions ever added (the log's length)"""
@@ -67,7 +76,8 @@ class ReplayBuffer:
         else:
             idx = torch.stack([torch.randint(0, n, (batch_size,), generator=g) for g in self.generators])
             idx = idx.add_(self._offsets).view(-1)
-        return Batch(*(self.t[k].index_select(0, idx).view(self.K, batch_size, -1) for k in self.FIELDS))
+        rows = self._rows_t.index_select(0, idx).view(self.K, batch_size, -1)
+        return Batch(*(rows[..., self.cols[k]] for k in self.FIELDS))
 
     # --- checkpoints ----------------------------------------------------------------
     def save_new(self, folder: Path, k: int = 0) -> None:
