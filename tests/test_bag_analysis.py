@@ -237,25 +237,49 @@ def test_swap_point(lockstep):
     assert eff["stamp_ns"] == swap_stamp + 3 * DT
 
 
-def test_realtime_jitter_against_the_nominal_period(tmp_path):
+def test_realtime_jitter_and_stale_actions(tmp_path):
     lp = Loop(tmp_path / "rt", {"mode": "realtime", "rate_factor": 0.2, "dt": 0.01})  # nominal 2 ms
+    ms = 1_000_000
+    # --- episode 0: six steps, wall gaps 2, 2, 2.5, 1, 2, 4 ms; truncated ---------------------------
+    o = [lp.reset()]
+    lp.answer(o[0], 100_000)
+    o.append(lp.step(1.0, o[0], step_wall=2 * ms))
+    lp.answer(o[1], 100_000)
+    lp.answer(o[1], 150_000, first=False)  # a second answer: stale
+    o.append(lp.step(1.0, o[1], step_wall=2 * ms))
+    lp.answer(o[2], 2_550_000)  # after step 3; taken (newest so far), then replaced by o3's answer: not stale
+    o.append(lp.step(1.0, o[1], L, step_wall=2_500_000))  # step 3 holds o1's action
+    lp.answer(o[3], 100_000)
+    o.append(lp.step(1.0, o[3], step_wall=1 * ms))
+    lp.answer(o[4], 2_200_000)  # arrives after o5's answer was taken: older than the newest, stale
+    o.append(lp.step(1.0, o[3], L, step_wall=2 * ms))  # step 5 holds o3's action
+    lp.answer(o[5], 100_000)
+    o.append(lp.step(1.0, o[5], step_wall=4 * ms, truncated=True))
+    # --- episode 1: four steps 2 ms apart, terminated; o3 is answered only after the next reset ------
+    o = [lp.reset()]  # the reset's 50 ms gap is not a period
+    for k in range(3):
+        lp.answer(o[k], 100_000)
+        o.append(lp.step(1.0, o[k], step_wall=2 * ms))
+    o.append(lp.step(1.0, o[2], L, step_wall=2 * ms, terminated=True))  # step 4 holds o2's action
+    late = o[3]
+    # --- episode 2: one step; episode 1's o3 answered now, newer than any taken but from before
+    # this episode: stale -------------------------------------------------------------------
     o = lp.reset()
-    for j, gap in enumerate([2.0, 2.0, 2.5, 1.0, 2.0, 4.0], start=1):
-        lp.answer(o, 100_000)
-        o = lp.step(1.0, o, step_wall=round(gap * 1e6), truncated=j == 6)
-    o = lp.reset()  # the reset's 50 ms gap is not a period
-    for j in (1, 2):
-        lp.answer(o, 100_000)
-        o = lp.step(1.0, o, step_wall=2_000_000, terminated=j == 2)
+    lp.answer(late, 50_000_000 + 2 * ms + 50_000)
+    lp.answer(o, 100_000)
+    lp.step(1.0, o, step_wall=2 * ms, terminated=True)
     lp.close()
     a = an.analyze(tmp_path / "rt")
     j = a.jitter
-    # intervals between step records: 2.0 2.5 1.0 2.0 4.0 | 2.0 -> |error| 0 .5 1 0 2 | 0
-    assert (j["n"], j["nominal_period_ms"], j["nominal_source"]) == (6, 2.0, "dt x rate_factor")
-    assert j["within_1ms"] == pytest.approx(5 / 6)
-    assert j["abs_error_ms"]["p50"] == pytest.approx(0.25) and j["abs_error_ms"]["max"] == pytest.approx(2.0)
-    assert j["mean_period_ms"] == pytest.approx(13.5 / 6)
-    assert a.returns["mean"] == 4.0 and a.returns["std"] == 2.0
+    # intervals between step records: 2 2.5 1 2 4 | 2 2 2 -> |error| 0 .5 1 0 2 | 0 0 0
+    assert (j["n"], j["nominal_period_ms"], j["nominal_source"]) == (8, 2.0, "dt x rate_factor")
+    assert j["within_1ms"] == pytest.approx(7 / 8)
+    assert j["abs_error_ms"]["p50"] == 0.0 and j["abs_error_ms"]["max"] == pytest.approx(2.0)
+    assert j["abs_error_ms"]["p95"] == pytest.approx(1.65)  # between 1 and 2 at 0.95 x 7 = 6.65
+    assert j["mean_period_ms"] == pytest.approx(17.5 / 8)
+    assert a.returns["mean"] == pytest.approx(11 / 3) and a.returns["std"] == pytest.approx(np.std([6, 4, 1]))
+    assert a.pairing["lag_steps"] == {"0": 8, "1": 3} and a.steps["late"] == 3
+    assert a.pairing["stale"] == 3  # the duplicate, o4's, episode 1's o3; o2's was taken, then replaced
     # without rate_factor the median interval is the nominal, with a warning
     rec = an.read_records(tmp_path / "rt")
     rec.metadata.pop("rate_factor")

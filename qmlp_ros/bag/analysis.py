@@ -24,7 +24,7 @@ policy status) are shown next to them, so a disagreement is visible.
 | policy_latency_ms | | `latency_ms` of the last `/qmlp/policy_status` (measured inside the policy node), if recorded |
 | pairing | unanswered | recorded observations without any action of that stamp, terminal observations excluded (the bridge waits for none) |
 | | orphans | actions whose stamp is no recorded observation's |
-| | stale | actions the bridge must have ignored: a second answer to the same observation, or an answer that reached the recorder after the step taken while its observation was current was recorded, and that no step applied; answers to terminal observations excluded |
+| | stale | actions the bridge must have ignored, replaying its rule in recorder order (answers to terminal observations excluded). Lockstep: a second answer to one observation, or an answer received after the step taken while its observation was current (the watchdog moved on). Realtime: an answer not newer than the newest accepted before it, or older than the episode of the latest observation received |
 | | lag_steps | histogram over applied steps of `step_lags` (see there); watchdog steps have no lag |
 | steps | late, watchdog, clipped, dropped | records with FLAG_LATE, FLAG_WATCHDOG, FLAG_CLIPPED, FLAG_DROPPED set |
 | loop | steps_per_s | (records - 1) / (last minus first `/qmlp/step` log time) |
@@ -38,6 +38,7 @@ reset), so stamp arithmetic is exact; dt is inferred from the step stamps.
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 from collections import Counter
@@ -258,7 +259,7 @@ def pair_actions(observations: Sequence[Stamped], actions: Sequence[Stamped],
 
 def stale_actions(pairing: Pairing, steps: Sequence[StepRecord], dt_ns: int | None,
                   terminal_stamps: Collection[int]) -> int:
-    """Actions the bridge ignored as stale, judged from the bag (see the module table)."""
+    """Lockstep: actions the bridge ignored as stale, judged from recorder times (module table)."""
     applied = {s.action_stamp_ns for s in steps if s.action_stamp_ns is not None}
     step_log = {s.stamp_ns: s.log_ns for s in steps}
     n = sum(1 for a in pairing.duplicates if a.stamp_ns not in terminal_stamps)
@@ -271,6 +272,31 @@ def stale_actions(pairing: Pairing, steps: Sequence[StepRecord], dt_ns: int | No
         closed = step_log.get(k + dt_ns)
         if closed is not None and a.log_ns > closed:
             n += 1
+    return n
+
+
+def stale_actions_realtime(observations: Sequence[Stamped], actions: Sequence[Stamped],
+                           episode_starts: Collection[int], terminal_stamps: Collection[int]) -> int:
+    """Realtime: actions the bridge ignored as stale, replaying its acceptance rule in recorder order.
+
+    The bridge takes an action if it is newer than the newest it took, and not from before the
+    episode of the current observation; recorder reception order stands in for the bridge's.
+    """
+    obs = sorted(observations, key=lambda o: o.log_ns)
+    obs_log = [o.log_ns for o in obs]
+    starts = sorted(episode_starts)
+    newest, n = -1, 0
+    for a in sorted(actions, key=lambda a: a.log_ns):
+        if a.stamp_ns in terminal_stamps:
+            continue
+        i = bisect.bisect_right(obs_log, a.log_ns) - 1
+        current = obs[i].stamp_ns if i >= 0 else a.stamp_ns
+        j = bisect.bisect_right(starts, current) - 1
+        start = starts[j] if j >= 0 else -1
+        if a.stamp_ns <= newest or a.stamp_ns < start:
+            n += 1
+        else:
+            newest = a.stamp_ns
     return n
 
 
@@ -452,6 +478,7 @@ def analyze_records(rec: RunRecords, bag: str = "") -> BagAnalysis:
 
     # --- pairing and latency --------------------------------------------------------------------
     terminal = {s.stamp_ns for s in steps if s.terminated or s.truncated}
+    starts = {g[0].stamp_ns - (g[0].step * dt_ns) for g in groups} if dt_ns else set()  # reset observations
     p = pair_actions(rec.observations, rec.actions, terminal)
     lat = np.array(sorted(p.latency_ns[k] for k in p.latency_ns), dtype=np.int64)
     lags = compute_lags(steps, dt_ns) if dt_ns else []
@@ -460,7 +487,8 @@ def analyze_records(rec: RunRecords, bag: str = "") -> BagAnalysis:
                "unanswered": len(p.unanswered), "unanswered_stamps_ns": sorted(p.unanswered)[:20],
                "terminal_observations": len(terminal & {o.stamp_ns for o in rec.observations}),
                "orphans": len(p.orphans), "duplicates": len(p.duplicates),
-               "stale": stale_actions(p, steps, dt_ns, terminal),
+               "stale": stale_actions_realtime(rec.observations, rec.actions, starts, terminal)
+               if mode == "realtime" else stale_actions(p, steps, dt_ns, terminal),
                "lag_steps": {str(k): lag_hist[k] for k in sorted(lag_hist)}}
 
     # --- loop rate and jitter ---------------------------------------------------------------------
