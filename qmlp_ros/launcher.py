@@ -89,8 +89,7 @@ def part_commands(cfg: SimConfig, meta: dict) -> dict[str, list[str]]:
         out["recorder"] = rec
     out["policy_node"] = py + ["policy-node", "--policy", cfg.policy, "--env", cfg.env]
     params = {"mode": cfg.mode, "seed": cfg.seed, "episodes": cfg.episodes, "rate_factor": float(cfg.rate_factor),
-              "watchdog_timeout": float(cfg.watchdog_timeout),
-              "wait_for_subscribers": 2 if cfg.bag else 1}
+              "watchdog_timeout": float(cfg.watchdog_timeout)}
     params.update(cfg.perturbations)
     bridge = py + ["bridge", "--env", cfg.env, "--ros-args"]
     for k, v in params.items():
@@ -210,12 +209,9 @@ def run_sim(cfg: SimConfig, *, on_episode=None, meta: dict | None = None) -> Sim
             if name in codes and codes[name] not in (0, -signal.SIGINT):
                 failures.append(f"{name} exited with status {codes[name]} (log: {logs[name]})")
     ends = [e for e in monitor.events if e.get("event") == "end"]
-    starts = [e for e in monitor.events if e.get("event") == "start"]
-    sps = None
-    if ends and starts:
-        wall = ends[-1]["_wall"] - starts[0]["_wall"]
-        steps = sum(int(e.get("length", 0)) for e in ends)
-        sps = steps / wall if wall > 0 else None
+    st = monitor.bridge_status
+    # the bridge's own clock: env steps over wall seconds since its first episode began
+    sps = st["steps"] / st["elapsed_s"] if st.get("elapsed_s") and st.get("steps") else None
     episodes = [{k: v for k, v in e.items() if not k.startswith("_")} for e in ends]
     if not failures and len(episodes) < cfg.episodes:
         failures.append(f"{len(episodes)} of {cfg.episodes} episodes reported")
