@@ -37,12 +37,15 @@ call cut it; such an episode does not count towards `episodes`).
 
 `/qmlp/bridge_status` JSON: state (running, paused, done, stopped), mode, sim_time, episode,
 steps, episodes (complete), interrupted (cut by reset), rejected, clipped, watchdog, late,
-missing, dropped, stale, overruns, steps_per_s (since the last status), and in realtime
+missing, dropped, stale, overruns, steps_per_s (since the last status), elapsed_s (wall
+seconds since the first episode began), and in realtime
 period_error_ms {n, p50, p90, p99, max} (tick time minus its scheduled time, last 2000 ticks).
 
 ## Stepping
-- lockstep: waits at start until /qmlp/observation has a subscriber and /qmlp/action a
-  publisher (so the first observation is not lost to discovery); then publish the observation, wait for the first valid action whose stamp equals
+- start (both modes, unless wait_for_policy is false): wait until /qmlp/observation has a
+  subscriber and /qmlp/action a publisher, so the first observations are not lost to DDS
+  discovery; the clock does not start before.
+- lockstep: publish the observation, wait for the first valid action whose stamp equals
   it, step. Actions answering any other observation are ignored and counted `stale`.
   Same seed and same answers: the same episode, whatever the timing.
 - realtime: ticks on an absolute wall schedule (t0 + k x dt x rate_factor, plus jitter);
@@ -84,16 +87,19 @@ period_error_ms {n, p50, p90, p99, max} (tick time minus its scheduled time, las
 | gear_scale           | double[2]    | [1.0, 1.0]  | [lo, hi], drawn per episode at reset |
 | perturb_seed         | int          | 0           | seed of dynamics, drop and jitter draws |
 | pause_step_count     | int          | 1           | steps per /qmlp/step_once |
+| wait_for_policy      | bool         | true        | at start, wait for a policy's endpoints (read at start) |
 Noise sigmas, latency, drop and jitter act from the next step; dynamics ranges and
 perturb_seed from the next reset; mode and rate_factor restart the realtime schedule.
 
 ## Services (std_srvs)
 | name            | type    | what |
 |-----------------|---------|------|
-| /qmlp/reset     | Trigger | end the episode now (reason "reset") and start the next, seeded by the `seed` sequence; to reset with seed s: set `seed` to s, then call |
+| /qmlp/reset     | Trigger | end the episode now (reason "reset") and start the next, seeded by the `seed` sequence; works while paused |
 | /qmlp/pause     | SetBool | data=true pauses stepping (the clock stops), false resumes |
 | /qmlp/step_once | Trigger | while paused: advance `pause_step_count` steps (lockstep: each waits for its action) |
-Plus the standard parameter services (`/sim_bridge/set_parameters`, ...).
+Plus the standard parameter services (`/sim_bridge/set_parameters`, ...). To start an
+episode with seed s: pause (so that no episode ends meanwhile), set `seed` to s, call
+/qmlp/reset, resume; the reset's response names the seed.
 
 ## Exit
 0 after `episodes` complete episodes (a launcher can wait on it) or on SIGINT/SIGTERM, with
@@ -249,6 +255,7 @@ class BridgeNode(Node):
         self._next_housekeeping = 0.0
         self._next_status = 0.0
         self._status_steps, self._status_wall = 0, time.monotonic()
+        self._started_wall = None  # when the first episode began
         self._perturb_json = None
 
     # --- parameters ------------------------------------------------------------------------
@@ -376,23 +383,23 @@ class BridgeNode(Node):
         `executor.spin_once(0)` every HOUSEKEEPING_S.
         """
         self.executor_ref = executor
-        if self.cfg.mode == "lockstep":
+        if self.cfg.wait_for_policy:
             self._wait_for_policy()
         while not (self.done or self.stop_requested) and self.context.ok():
             self._housekeeping()
             if self.reset_pending or self.core.done:
                 self._begin_episode()
                 continue
-            if self.paused and self.steps_allowed == 0:
+            if self.paused and self.steps_allowed <= 0:
                 self.pump.pump(HOUSEKEEPING_S)
                 continue
             stepped = self._lockstep_step() if self.cfg.mode == "lockstep" else self._realtime_tick()
-            if stepped and self.paused:
-                self.steps_allowed -= 1
+            if stepped and self.paused:  # a step already under way when the pause came counts as none
+                self.steps_allowed = max(0, self.steps_allowed - 1)
         return 0
 
     def _wait_for_policy(self) -> None:
-        """Lockstep: publish the first observation only once a policy can hear it and answer.
+        """Publish the first observation only once a policy can hear it and answer.
 
         Without this the first observation goes out before DDS discovery has matched the
         policy, and the first step waits for the watchdog.
@@ -402,7 +409,7 @@ class BridgeNode(Node):
             if self.pub_obs.get_subscription_count() and self.sub_action.get_publisher_count():
                 break
             if not logged:
-                self.get_logger().info(f"lockstep: waiting for a policy (a subscriber of {self.pub_obs.topic_name} "
+                self.get_logger().info(f"waiting for a policy (a subscriber of {self.pub_obs.topic_name} "
                                        f"and a publisher of {self.sub_action.topic_name})")
                 logged = True
             self._housekeeping()
@@ -413,7 +420,7 @@ class BridgeNode(Node):
             self.pump.pump(0.01)
 
     def _interrupted(self) -> bool:
-        return (self.stop_requested or self.reset_pending or (self.paused and self.steps_allowed == 0)
+        return (self.stop_requested or self.reset_pending or (self.paused and self.steps_allowed <= 0)
                 or not self.context.ok())
 
     def _housekeeping(self) -> None:
@@ -543,6 +550,8 @@ class BridgeNode(Node):
         if self.done:
             return
         self.episode += 1
+        if self._started_wall is None:
+            self._started_wall = time.monotonic()
         self.episode_seed = self._next_seed()
         self._seed_index += 1
         obs = self.core.reset(seed=self.episode_seed)
@@ -603,7 +612,8 @@ class BridgeNode(Node):
         d = {"state": state, "mode": self.cfg.mode, "sim_time": self.t_ns / 1e9, "episode": self.episode,
              "steps": c.steps, "episodes": n.episodes, "interrupted": n.interrupted, "rejected": c.rejected,
              "clipped": c.clipped, "watchdog": n.watchdog, "late": n.late, "missing": n.missing,
-             "dropped": n.dropped, "stale": n.stale, "overruns": n.overruns, "steps_per_s": round(rate, 1)}
+             "dropped": n.dropped, "stale": n.stale, "overruns": n.overruns, "steps_per_s": round(rate, 1),
+             "elapsed_s": round(now - self._started_wall, 3) if self._started_wall else 0.0}
         if self._period_n:
             e = self._period_err[: min(self._period_n, PERIOD_WINDOW)] * 1e3
             p50, p90, p99 = np.percentile(e, [50, 90, 99])

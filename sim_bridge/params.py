@@ -63,6 +63,9 @@ class BridgeConfig:
     """seed of the perturbation draws (dynamics, drops, jitter), combined with each episode's seed"""
     pause_step_count: int = 1
     """steps that one /qmlp/step_once call advances while paused"""
+    wait_for_policy: bool = True
+    """at start, wait until /qmlp/observation has a subscriber and /qmlp/action a publisher
+    (both modes), so the first observations are not lost to DDS discovery"""
 
     @property
     def dynamics(self) -> DynamicsRanges:
@@ -121,6 +124,10 @@ def convert(name: str, value):
     if name not in FIELDS:
         raise ValueError(f"unknown parameter {name!r}")
     default = FIELDS[name].default
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ValueError(f"{name} must be true or false, got {value!r} ({_kind(value)})")
+        return value
     if isinstance(default, str):
         if not isinstance(value, str):
             raise ValueError(f"{name} must be a string, got {value!r} ({_kind(value)})")

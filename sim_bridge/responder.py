@@ -11,7 +11,9 @@ actions it sent, `/qmlp/step` stamps and values, and the `/qmlp/episode` events 
 With `--exit-when-done` it exits once `/qmlp/bridge_status` says the bridge is done.
 
     python -m sim_bridge.responder --env HalfCheetah-v5 --policy random --record out.npz
-The `Responder` class is the same thing in-process, with any `answer(stamp_ns, obs)`.
+The `Responder` class is the same thing in-process, with any `answer(stamp_ns, obs)`;
+call `connect()` once the bridge is up: it answers only when it can also see everything
+the bridge publishes, so a recording made by it misses nothing.
 """
 
 from __future__ import annotations
@@ -54,19 +56,19 @@ class Responder(Node):
         super().__init__(name, **node_kwargs)
         self.answer = answer
         self.record = record
-        self.pub_action = self.create_publisher(JointState, T.ACTION, T.qos("loop"))
-        subs = [self.create_subscription(JointState, T.OBSERVATION, self._on_obs, T.qos("loop"))]
+        self.watched = []
         if watch:
-            subs += [self.create_subscription(JointState, T.STEP, self._on_step, T.qos("loop")),
-                     self.create_subscription(String, T.EPISODE, self._on_episode, T.qos("events")),
-                     self.create_subscription(String, T.BRIDGE_STATUS, self._on_status, T.qos("latched")),
-                     self.create_subscription(String, T.PERTURBATIONS, self._on_perturb, T.qos("latched"))]
+            self.watched += [self.create_subscription(JointState, T.STEP, self._on_step, T.qos("loop")),
+                             self.create_subscription(String, T.EPISODE, self._on_episode, T.qos("events")),
+                             self.create_subscription(String, T.BRIDGE_STATUS, self._on_status, T.qos("latched")),
+                             self.create_subscription(String, T.PERTURBATIONS, self._on_perturb, T.qos("latched"))]
         if clock:
-            subs.append(self.create_subscription(Clock, T.CLOCK, self._on_clock, T.qos("clock")))
+            self.watched.append(self.create_subscription(Clock, T.CLOCK, self._on_clock, T.qos("clock")))
+        self.pub_action = None
+        self.pump_ = Pump(self, self.watched)
         self.clock_ns: list[int] = []
         self.obs_wall: list[float] = []
         self.step_wall: list[float] = []
-        self.pump_ = Pump(self, subs)
         self.msg = JointState()
         self.obs_stamps: list[int] = []
         self.obs: list[np.ndarray] = []
@@ -126,6 +128,22 @@ class Responder(Node):
         self.perturbations.append(json.loads(msg.data))
 
     # --- driving -----------------------------------------------------------------------------
+    def connect(self, timeout_s: float = 30.0) -> None:
+        """Once every watched topic has the bridge's publisher, start answering.
+
+        The bridge starts stepping as soon as it sees an observation subscriber and an action
+        publisher; creating those last means nothing the bridge sends is missed here.
+        """
+        deadline = time.monotonic() + timeout_s
+        while not all(s.get_publisher_count() for s in self.watched):
+            if time.monotonic() > deadline:
+                missing = [s.topic_name for s in self.watched if not s.get_publisher_count()]
+                raise TimeoutError(f"no publisher of {', '.join(missing)} after {timeout_s:g} s: is the bridge up?")
+            self.pump(0.02)
+        self.pub_action = self.create_publisher(JointState, T.ACTION, T.qos("loop"))
+        obs = self.create_subscription(JointState, T.OBSERVATION, self._on_obs, T.qos("loop"))
+        self.pump_ = Pump(self, [obs, *self.watched])
+
     def pump(self, timeout_s: float = 0.05) -> int:
         return self.pump_.pump(timeout_s)
 
@@ -182,12 +200,14 @@ def main(argv: list[str] | None = None) -> int:
     node = Responder(policy(args.policy, args.env, args.seed), record=bool(args.record),
                      watch=bool(args.record) or args.exit_when_done)
     try:
+        node.connect(timeout_s=60.0)
         print("responder ready", flush=True)
         while not stop and rclpy.ok():
             node.pump(0.05)
             if args.exit_when_done and node.status.get("state") in ("done", "stopped"):
                 for _ in range(5):  # what the bridge sent just before its last status
                     node.pump(0.01)
+                print(json.dumps(node.status), flush=True)
                 break
     finally:
         if args.record:

@@ -142,6 +142,7 @@ def test_bad_actions_are_rejected_or_clipped_and_watchdog_applies_safe_action(pr
     me = client(answer)
     bridge = procs.start(bridge_cmd(12, episodes=1, watchdog_timeout=0.3, safe_action="[0.1,0.1,0.1,0.1,0.1,0.1]"),
                          "bridge")
+    me.connect()
     me.spin_until(lambda: me.status.get("state") == "done", 40, "the bridge to finish")
     finished(bridge)
     st = me.status
@@ -165,19 +166,26 @@ def test_bad_actions_are_rejected_or_clipped_and_watchdog_applies_safe_action(pr
 def test_clock_monotonic_across_resets_services_and_parameters(procs, client):
     me = client(lambda ns, obs: np.zeros(6), clock=True)
     bridge = procs.start(bridge_cmd(15, seed=3, pause_step_count=3), "bridge")
+    me.connect()
     me.spin_until(lambda: sum(e["event"] == "end" for e in me.events) >= 2, 30, "two episodes")
     # pause: the clock stops; step_once advances exactly pause_step_count steps
     assert call(me, SetBool, T.SRV_PAUSE, SetBool.Request(data=True)).success
     me.spin_until(lambda: me.status.get("state") == "paused", 5, "paused status")
-    wait_for(lambda: not me.pump(0.3), 5, what="the loop to go quiet")
+
+    def quiet():
+        k = len(me.steps)
+        me.pump(0.3)
+        return len(me.steps) == k
+
+    wait_for(quiet, 5, what="the steps to stop")
     n = len(me.steps)
     r = call(me, Trigger, T.SRV_STEP, Trigger.Request())
     assert r.success and "3 step" in r.message
     me.spin_until(lambda: len(me.steps) >= n + 3, 5, "three steps")
     me.pump(0.3)
-    assert len(me.steps) == n + 3
-    assert call(me, SetBool, T.SRV_PAUSE, SetBool.Request(data=False)).success
-    # reset mid-episode with a chosen seed: set `seed`, then call reset
+    assert len(me.steps) == n + 3, [tuple(s[3:6]) for s in me.steps[n - 3:]]
+    # reset mid-episode with a chosen seed: (paused, so that no episode ends meanwhile) set
+    # `seed`, call reset, resume
     params = AsyncParameterClient(me, "sim_bridge")
     assert params.wait_for_services(5)
     fut = params.set_parameters([Parameter("seed", value=42)])
@@ -185,6 +193,7 @@ def test_clock_monotonic_across_resets_services_and_parameters(procs, client):
     assert fut.result().results[0].successful
     r = call(me, Trigger, T.SRV_RESET, Trigger.Request())
     assert r.success and "seed 42" in r.message
+    assert call(me, SetBool, T.SRV_PAUSE, SetBool.Request(data=False)).success
     me.spin_until(lambda: any(e.get("seed") == 42 for e in me.events), 10, "the episode seeded 42")
     assert any(e["event"] == "end" and e["reason"] == "reset" for e in me.events)
     # bad values are refused with the reason; good ones announced on /qmlp/perturbations
@@ -203,7 +212,9 @@ def test_clock_monotonic_across_resets_services_and_parameters(procs, client):
     me.spin_until(lambda: me.status.get("state") == "stopped", 5, "the last status")
     clock = np.array(me.clock_ns)
     assert np.all(np.diff(clock) > 0), "the clock went backwards or stood still"
-    assert len(clock) >= 4 * 16
+    # the resets are in it (the clock subscription may match a few ticks after the start)
+    starts = [round(e["stamp"] * 1e9) for e in me.events if e["event"] == "start" and e["stamp"] * 1e9 >= clock[0]]
+    assert len(starts) >= 3 and set(starts) <= set(clock.tolist())
     assert np.all(np.diff(me.obs_stamps) > 0)
     assert me.status["interrupted"] == 1
 
@@ -222,6 +233,7 @@ def test_latency_and_drops_over_dds(procs, client):
     n_steps = 400
     bridge = procs.start(bridge_cmd(n_steps, seed=2, episodes=1, obs_latency_steps=2, action_latency_ms=150.0,
                                     drop_prob=0.2, perturb_seed=9), "bridge")
+    me.connect()
     me.spin_until(lambda: me.status.get("state") == "done", 40, "the bridge to finish")
     finished(bridge)
     st, p = me.status, me.perturbations[-1]

@@ -1,0 +1,77 @@
+"""The bridge in realtime over real DDS: period held, late/missing counted, watchdog.
+
+The machine is small and shared (two cores, training runs beside the tests), so the
+period assertions are loose; the figures are printed (`pytest -s`) for the report.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim_bridge import topics as T
+from sim_bridge.responder import Reply
+from tests.test_bridge_lockstep import DT_NS, bridge_cmd, client, finished  # noqa: F401 - client is a fixture
+
+pytestmark = pytest.mark.ros
+PERIOD_S = 0.01  # HalfCheetah dt 0.05 x rate_factor 0.2
+
+
+@pytest.mark.timeout(60)
+def test_realtime_holds_its_period(procs, client):  # noqa: F811
+    me = client(lambda ns, obs: np.zeros(6))
+    n = 400
+    bridge = procs.start(bridge_cmd(n, mode="realtime", rate_factor=0.2, episodes=1), "bridge")
+    me.connect()
+    me.spin_until(lambda: me.status.get("state") == "done", 40, "the bridge to finish")
+    finished(bridge)
+    st = me.status
+    err = st["period_error_ms"]
+    wall = np.diff(me.step_wall)
+    p = np.percentile(np.abs(wall - PERIOD_S) * 1e3, [50, 90, 99])
+    print(f"\nrealtime {PERIOD_S * 1e3:g} ms period, {n} ticks: bridge tick error ms {err}; "
+          f"step inter-arrival at the subscriber |error| ms p50 {p[0]:.3f} p90 {p[1]:.3f} p99 {p[2]:.3f}; "
+          f"late {st['late']} missing {st['missing']} overruns {st['overruns']}")
+    assert err["n"] == n
+    assert err["p50"] < 1.0, err  # ticks start within a millisecond of schedule, typically
+    # absolute schedule: no drift, the whole run takes n periods of wall time
+    assert len(me.step_wall) == n, (len(me.step_wall), len(me.obs_stamps))
+    span = me.step_wall[-1] - me.step_wall[0]
+    assert span == pytest.approx((n - 1) * PERIOD_S, rel=0.05)
+    assert st["missing"] + st["late"] < 0.2 * n, st
+    assert st["watchdog"] == 0
+
+
+@pytest.mark.timeout(60)
+def test_realtime_counts_late_and_missing_and_watchdog_fires(procs, client):  # noqa: F811
+    start = {}
+
+    def answer(ns, obs):
+        j = (ns - start.setdefault("ns", ns)) // DT_NS
+        if j < 30:
+            return np.full(6, 0.2)
+        if j < 60:
+            return [Reply(np.full(6, 0.4), ns - DT_NS)]  # answers the previous observation: late
+        if j < 90:
+            return np.full(6, 0.6) if j % 3 == 0 else None  # two in three missing
+        return None  # silence: the watchdog
+
+    me = client(answer)
+    bridge = procs.start(bridge_cmd(150, mode="realtime", rate_factor=0.4, episodes=1, watchdog_timeout=0.25,
+                                    safe_action="[-0.5,-0.5,-0.5,-0.5,-0.5,-0.5]"), "bridge")
+    me.connect()
+    me.spin_until(lambda: me.status.get("state") == "done", 40, "the bridge to finish")
+    finished(bridge)
+    st = me.status
+    steps, applied = np.array(me.steps), np.array(me.applied)
+    flags = steps[:, T.STEP_FIELDS.index("flags")].astype(int)
+    print(f"\nlate {st['late']} missing {st['missing']} watchdog {st['watchdog']} stale {st['stale']}")
+    assert 25 <= st["late"] <= 40, st
+    assert 15 <= st["missing"] <= 35, st
+    assert st["watchdog"] >= 20, st  # 60 silent ticks of 20 ms, the first 0.25 s held
+    assert np.all(flags[35:58] & T.FLAG_LATE)
+    late_held = applied[35:58]
+    assert np.all(late_held == 0.4)
+    wd = flags & T.FLAG_WATCHDOG > 0
+    assert wd.sum() == st["watchdog"] and np.all(applied[wd] == -0.5)
+    assert np.all(wd[-20:])  # ever since the policy fell silent
