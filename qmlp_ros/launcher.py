@@ -162,6 +162,7 @@ def run_sim(cfg: SimConfig, *, on_episode=None, meta: dict | None = None) -> Sim
     """Run the loop to completion (or Ctrl-C / timeout); never leaves a child running."""
     ensure_local_discovery()
     meta = dict(meta or {}) | {"env": cfg.env, "seed": cfg.seed, "mode": cfg.mode, "episodes": cfg.episodes,
+                               "rate_factor": cfg.rate_factor, "watchdog_timeout": cfg.watchdog_timeout,
                                "policy": cfg.policy, "perturbations": json.dumps(cfg.perturbations, sort_keys=True)}
     log_dir = Path(cfg.log_dir or (Path(cfg.bag).parent / f".{Path(cfg.bag).name}-logs" if cfg.bag else
                                    Path(os.environ.get("TMPDIR", "/tmp")) / f"qmlp-sim-{os.getpid()}"))
