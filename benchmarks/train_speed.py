@@ -15,7 +15,7 @@ Seed-batched training (`--seeds K`, default 5) is compared with separate runs on
   separate: two single-seed processes at once, aggregate = sum of their steps/s (the steady
             state of running K runs two at a time, without the tail of a last lone run);
   batched:  the K seeds split over two processes at once (e.g. 3 + 2), aggregate = sum of
-            seeds x steps/s.
+            seeds x steps/s; and all K seeds in one process with 2 torch threads.
 and on one core: one batched process of K seeds against one single-seed process, alone.
 
 Also: peak RSS of a run whose 1M-transition buffer is full (every page touched), and the
@@ -53,7 +53,7 @@ def peak_rss_mb() -> float:
 
 
 # --- workers (each runs in a subprocess of its own) ----------------------------------------
-def ours_config(algo: str, actor: str, warmup: int, steps: int, buffer: int):
+def ours_config(algo: str, actor: str, warmup: int, steps: int, buffer: int, threads: int = 1):
     from policies.presets import paper_preset
     from training.config import TrainConfig
 
@@ -63,7 +63,7 @@ def ours_config(algo: str, actor: str, warmup: int, steps: int, buffer: int):
         extra = {"hidden": hidden, "kappa": kappa, "init": init}
     return TrainConfig(env=ENV, algo=algo, actor=actor, steps=warmup + steps, start_steps=warmup,
                        learning_starts=warmup, eval_every=1000, eval_episodes=1, checkpoint_every=10**9,
-                       buffer_size=buffer, threads=1, **extra)
+                       buffer_size=buffer, threads=threads, **extra)
 
 
 def timed_window(marks: list[tuple[int, float]], warmup: int, steps: int) -> float:
@@ -99,7 +99,7 @@ def worker_batched(a) -> dict:
 
     from training.batched import BatchedTrainer
 
-    cfg = ours_config(a.algo, a.actor, a.warmup, a.steps, a.buffer)
+    cfg = ours_config(a.algo, a.actor, a.warmup, a.steps, a.buffer, a.threads)
 
     class Timed(BatchedTrainer):
         marks: list[tuple[int, float]] = []
@@ -210,6 +210,7 @@ def main() -> int:
     ap.add_argument("--actor", default="mlp", help=argparse.SUPPRESS)
     ap.add_argument("--buffer", type=int, default=1_000_000, help=argparse.SUPPRESS)
     ap.add_argument("--k", type=int, default=1, help=argparse.SUPPRESS)
+    ap.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
     ap.add_argument("--first-seed", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--fill-buffer", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--obs-dim", type=int, default=17, help=argparse.SUPPRESS)
@@ -262,9 +263,11 @@ def main() -> int:
                                    + ([("batched", dict(ks, k=split[1], first_seed=split[0]))] if K > 1 else []))
             one_sep = run_one("ours", **ks)
             one_bat = run_one("batched", k=K, **ks)
+            two_thr = run_one("batched", k=K, threads=2, **ks)
             got = {"2 cores: separate runs, 2 at a time": sum(r["steps_per_s"] for r in two_sep),
                    f"2 cores: batched, {' + '.join(map(str, split))} seeds in 2 processes":
                        sum(r["steps_per_s"] for r in two_bat),
+                   f"2 cores: batched, {K} seeds in 1 process, 2 torch threads": two_thr["steps_per_s"],
                    "1 core: one separate run": one_sep["steps_per_s"],
                    f"1 core: batched, {K} seeds in 1 process": one_bat["steps_per_s"]}
             for k, v in got.items():
@@ -275,8 +278,9 @@ def main() -> int:
         print("| setting | aggregate steps/s |\n|---|---|")
         for n in names:
             print(f"| {n} | {med(res[n]):.1f} |")
-        print(f"ratio batched / separate: 2 cores {med(res[names[1]]) / med(res[names[0]]):.2f}x, "
-              f"1 core {med(res[names[3]]) / med(res[names[2]]):.2f}x")
+        print(f"ratio batched / separate: 2 cores {med(res[names[1]]) / med(res[names[0]]):.2f}x "
+              f"(2 threads: {med(res[names[2]]) / med(res[names[0]]):.2f}x), "
+              f"1 core {med(res[names[4]]) / med(res[names[3]]):.2f}x")
 
     if not a.no_memory:
         print("\n## memory: full 1M-transition buffer")

@@ -124,3 +124,48 @@ def test_seed_batched_equals_single_seeds(algo):
         for net in ("actor", "critic", "critic_target"):
             for name in want[net]:
                 close(got[net][name], want[net][name], f"seed {k} {net} {name}")
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_first_format_checkpoints_still_load(algo):
+    """Agent states of the first fast path (nn.Module critics, torch.optim Adam) load into this layout."""
+    from policies.networks import Actor
+
+    cfg = config(algo, "lqmlp")
+    src = fast_agent(cfg, seed=1)
+    for b in batches(3):
+        src.update(b)
+    new = src.state_dict()
+    keys = [n for n, _ in Actor(src.spec, src.actor.low, src.actor.high).named_parameters()]
+
+    def actor_sd(p):
+        return src.actor.member_state_dict(0, p)
+
+    def critic_sd(p):
+        return {f"weights.{j}": p[f"W{j}"] for j in range(3)} | {f"biases.{j}": p[f"b{j}"] for j in range(3)}
+
+    def adam(opt, named, order):
+        return {"state": {i: {"step": opt["step"].reshape(1), "exp_avg": named(opt["exp_avg"])[k],
+                              "exp_avg_sq": named(opt["exp_avg_sq"])[k]} for i, k in enumerate(order)},
+                "param_groups": [{"params": list(range(len(order)))}]}
+
+    ck = [f"weights.{j}" for j in range(3)] + [f"biases.{j}" for j in range(3)]
+    old = {"actor": actor_sd(new["actor"]), "critic": critic_sd(new["critic"]),
+           "critic_target": critic_sd(new["critic_target"]), "updates": new["updates"],
+           "actor_opt": adam(new["actor_opt"], actor_sd, keys), "critic_opt": adam(new["critic_opt"], critic_sd, ck)}
+    if algo == "td3":
+        old["actor_target"] = actor_sd(new["actor_target"])
+    else:
+        old["log_alpha"] = new["log_alpha"]["log_alpha"]
+        old["alpha_opt"] = adam(new["alpha_opt"], lambda x: {"log_alpha": x["log_alpha"]}, ["log_alpha"])
+    dst = fast_agent(cfg, seed=2)
+    dst.load_state_dict(old)
+    got = dst.state_dict()
+    for net in new:
+        if isinstance(new[net], dict):
+            for name, v in new[net].items():
+                if isinstance(v, dict):
+                    for n2, v2 in v.items():
+                        close(got[net][name][n2], v2, f"{net} {name} {n2}")
+                else:
+                    close(got[net][name], v, f"{net} {name}")

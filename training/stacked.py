@@ -71,9 +71,9 @@ class StackedActor:
         self._np = {k: v.numpy() for k, v in self.flat.p.items()}  # views for acting in numpy
 
     # --- layout conversions -----------------------------------------------------------------
-    def set_member(self, k: int, state: dict[str, Tensor]) -> None:
-        """Seed k's weights from an Actor state_dict (weights (out, in))."""
-        p = self.flat.p
+    def set_member(self, k: int, state: dict[str, Tensor], p: dict[str, Tensor] | None = None) -> None:
+        """Seed k's weights (in `p`, default these weights) from an Actor state_dict (weights (out, in))."""
+        p = self.flat.p if p is None else p
         with torch.no_grad():
             for key, name, c0, c1, is_w in self.layout:
                 v = torch.as_tensor(state[key])
@@ -250,9 +250,10 @@ class StackedAgent:
         return d
 
     def load_state_dict(self, d: dict, k: int | None = None) -> None:
-        if d.get("format") != 2:
-            raise ValueError("this checkpoint was written by an older qmlp (torch.nn critics); "
-                             "it cannot be resumed by this version: start the run afresh")
+        if "format" not in d:
+            d = self._from_first_format(d)
+        if d["format"] != 2:
+            raise ValueError(f"checkpoint agent format {d['format']} unknown (this qmlp reads 2 and the first one)")
 
         def put(flat, src, t=None):
             views = flat.p if t is None else flat.views_of(t)
@@ -268,3 +269,40 @@ class StackedAgent:
             put(flat, d[name]["exp_avg"], opt.exp_avg)
             put(flat, d[name]["exp_avg_sq"], opt.exp_avg_sq)
         self.updates = int(d["updates"])
+
+    def _from_first_format(self, d: dict) -> dict:
+        """A checkpoint of the first fast path (nn.Module StackedCritics, policies' Actor, torch.optim Adam
+        states) in this layout, so runs started before it can be resumed. Single-seed only, as those were."""
+        from policies.networks import Actor
+
+        actor_keys = [n for n, _ in Actor(self.spec, self.actor.low, self.actor.high).named_parameters()]
+        critic_keys = [f"weights.{j}" for j in range(3)] + [f"biases.{j}" for j in range(3)]
+
+        def actor_packed(sd: dict) -> dict:
+            out = {n: torch.zeros(1, *shape[1:]) for n, shape in self.actor.flat.shapes.items()}
+            self.actor.set_member(0, sd, out)
+            return out
+
+        def critic_packed(sd: dict) -> dict:
+            return {f"W{j}": sd[f"weights.{j}"].clone() for j in range(3)} | \
+                   {f"b{j}": sd[f"biases.{j}"].clone() for j in range(3)}
+
+        def adam(od: dict, keys: list[str], pack, like: dict) -> dict:
+            st = od["state"]
+            zero = {key: torch.zeros_like(like[key]) for key in keys}
+            moment = {m: pack({key: st[i][m] if i in st else zero[key] for i, key in enumerate(keys)})
+                      for m in ("exp_avg", "exp_avg_sq")}
+            step = st[0]["step"].reshape(()).clone().float() if 0 in st else torch.zeros(())
+            return {"step": step, **moment}
+
+        out: dict = {"format": 2, "updates": int(d["updates"])}
+        out["actor"] = actor_packed(d["actor"])
+        out["actor_opt"] = adam(d["actor_opt"], actor_keys, actor_packed, d["actor"])
+        out["critic"], out["critic_target"] = critic_packed(d["critic"]), critic_packed(d["critic_target"])
+        out["critic_opt"] = adam(d["critic_opt"], critic_keys, critic_packed, d["critic"])
+        if "actor_target" in d:
+            out["actor_target"] = actor_packed(d["actor_target"])
+        if "log_alpha" in d:
+            out["log_alpha"] = {"log_alpha": d["log_alpha"].reshape(1).clone()}
+            out["alpha_opt"] = adam(d["alpha_opt"], ["log_alpha"], lambda x: x, {"log_alpha": d["log_alpha"]})
+        return out
