@@ -311,6 +311,8 @@ class BridgeNode(Node):
         if (cfg.mode, cfg.rate_factor) != (old.mode, old.rate_factor):
             self._schedule = None
             self.last_valid_wall = time.monotonic()
+        if cfg.mode == "lockstep" and old.mode == "realtime" and self.latest and self.latest[1] == self.obs_ns:
+            self.answer = (self.latest[0], self.latest[2])  # the current observation was answered already
         self._publish_perturbations()
 
     # --- callbacks: actions and services -----------------------------------------------------
@@ -469,6 +471,8 @@ class BridgeNode(Node):
                 return False
             self.pump.pump(min(self._next_tick - now, HOUSEKEEPING_S))
             self._housekeeping()
+            if self._schedule is None:  # mode or rate_factor changed meanwhile: start over
+                return False
         self._period_err[self._period_n % PERIOD_WINDOW] = now - self._next_tick
         self._period_n += 1
         # --- choose the action for this tick ------------------------------------------------

@@ -6,6 +6,8 @@ period assertions are loose; the figures are printed (`pytest -s`) for the repor
 
 from __future__ import annotations
 
+import signal
+
 import numpy as np
 import pytest
 
@@ -75,3 +77,34 @@ def test_realtime_counts_late_and_missing_and_watchdog_fires(procs, client):  # 
     wd = flags & T.FLAG_WATCHDOG > 0
     assert wd.sum() == st["watchdog"] and np.all(applied[wd] == -0.5)
     assert np.all(wd[-20:])  # ever since the policy fell silent
+
+
+@pytest.mark.timeout(60)
+def test_mode_switches_at_runtime(procs, client):  # noqa: F811
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    me = client(lambda ns, obs: np.zeros(6))
+    bridge = procs.start(bridge_cmd(100_000), "bridge")
+    me.connect()
+    params = AsyncParameterClient(me, "sim_bridge")
+    assert params.wait_for_services(10)
+
+    def set_params(**kw):
+        fut = params.set_parameters([Parameter(k, value=v) for k, v in kw.items()])
+        me.executor_.spin_until_future_complete(fut, timeout_sec=5)
+        assert all(r.successful for r in fut.result().results), fut.result()
+
+    me.spin_until(lambda: len(me.steps) >= 100, 20, "lockstep steps")
+    set_params(mode="realtime", rate_factor=0.2)
+    me.spin_until(lambda: me.status.get("period_error_ms", {}).get("n", 0) >= 50, 20, "realtime ticks")
+    n = len(me.steps)
+    set_params(mode="lockstep")
+    me.spin_until(lambda: me.status.get("mode") == "lockstep" and len(me.steps) >= n + 300, 20, "lockstep again")
+    with pytest.raises(AssertionError, match="read-only|read only"):
+        set_params(env="Hopper-v5")
+    bridge.signal(signal.SIGINT)
+    assert bridge.wait(15) == 0
+    me.spin_until(lambda: me.status.get("state") == "stopped", 5, "the last status")
+    st = me.status
+    assert st["watchdog"] == 0 and st["stale"] == 0, st
