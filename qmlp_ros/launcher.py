@@ -40,6 +40,8 @@ class SimConfig:
     rate_factor: float = 1.0
     watchdog_timeout: float = 1.0
     perturbations: dict = field(default_factory=dict)
+    max_episode_steps: int = 0
+    """time limit per episode, 0 = the env's own"""
     timeout: float = 600.0
     """seconds before the run is declared failed"""
     log_dir: str | None = None
@@ -90,6 +92,8 @@ def part_commands(cfg: SimConfig, meta: dict) -> dict[str, list[str]]:
     out["policy_node"] = py + ["policy-node", "--policy", cfg.policy, "--env", cfg.env]
     params = {"mode": cfg.mode, "seed": cfg.seed, "episodes": cfg.episodes, "rate_factor": float(cfg.rate_factor),
               "watchdog_timeout": float(cfg.watchdog_timeout)}
+    if cfg.max_episode_steps:
+        params["max_episode_steps"] = cfg.max_episode_steps
     params.update(cfg.perturbations)
     bridge = py + ["bridge", "--env", cfg.env, "--ros-args"]
     for k, v in params.items():

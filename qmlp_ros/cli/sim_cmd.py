@@ -19,6 +19,7 @@ def register(sub) -> None:
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep: each step waits for its action (deterministic); realtime: wall-clock schedule")
     p.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i")
+    p.add_argument("--max-episode-steps", type=int, default=0, help="time limit per episode (0: the env's own)")
     p.add_argument("--rate-factor", type=float, default=1.0, help="realtime: period = env dt x this")
     p.add_argument("--watchdog-timeout", type=float, default=1.0, help="seconds without a valid action before the "
                    "safe action is applied")
@@ -87,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"bag directory {bag} exists and is not empty; choose another --bag")
     cfg = SimConfig(env=args.env, policy=os.path.abspath(policy), episodes=args.episodes, mode=args.mode,
                     seed=args.seed, bag=bag, rate_factor=args.rate_factor, watchdog_timeout=args.watchdog_timeout,
-                    perturbations=perturbations_of(args), timeout=args.timeout)
+                    perturbations=perturbations_of(args), timeout=args.timeout,
+                    max_episode_steps=args.max_episode_steps)
     if not args.json:
         print(f"qmlp sim: {args.env}, {pol.card.spec.kind} {pol.card.spec.algo} policy {policy} "
               f"(sha256 {pol.sha256[:12]}), {args.episodes} episodes, {args.mode}, seed {args.seed}", flush=True)

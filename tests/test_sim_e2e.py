@@ -1,0 +1,142 @@
+"""`qmlp sim` end to end over real DDS: bag read back, counts, returns, parity, swap, SIGINT."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from policies.arch import ActorSpec
+from policies.networks import make_actor
+from policies.policy_file import PolicyCard, load_policy, save_policy
+from qmlp_ros.bag.analysis import analyze, read_records
+from qmlp_ros.bag.reader import iter_messages, message_counts, read_run_metadata, read_summary
+from sim_bridge import topics as T
+from sim_bridge.core import SimCore
+from sim_bridge.envs import env_info
+from tests.ros_helpers import qmlp_cmd, wait_for
+from training.evaluate import run_episodes
+
+pytestmark = [pytest.mark.ros]
+ENV = "HalfCheetah-v5"
+
+
+def random_policy(path, seed):
+    info = env_info(ENV)
+    spec = ActorSpec.build("qmlp", info.obs_dim, info.act_dim, 64, kappa=1.0)
+    actor = make_actor(spec, info.action_low, info.action_high, seed=seed)
+    save_policy(path, PolicyCard(ENV, spec, info.action_low, info.action_high, seed=seed), actor.state_dict())
+    return path
+
+
+def sim(tmp_path, *args, timeout=240):
+    return subprocess.run(qmlp_cmd("sim", "--env", ENV, *args), capture_output=True, text=True, timeout=timeout,
+                          env=os.environ | {"PYTHONUNBUFFERED": "1"}, cwd=tmp_path)
+
+
+@pytest.mark.timeout(300)
+def test_sim_lockstep_bag_counts_returns_and_parity(ros_domain, tmp_path):
+    pol = random_policy(tmp_path / "p.safetensors", seed=0)
+    bag = tmp_path / "bag"
+    r = sim(tmp_path, "--policy", str(pol), "--episodes", "2", "--max-episode-steps", "150", "--bag", str(bag),
+            "--json")
+    assert r.returncode == 0, r.stdout + r.stderr
+    res = json.loads(r.stdout)
+    assert res["ok"] and len(res["episodes"]) == 2
+    printed = [e["return"] for e in res["episodes"]]
+
+    # --- the bag, read back by the mcap library's ROS 2 decoder ---------------------------
+    summary = read_summary(bag)
+    counts = message_counts(bag)
+    assert counts == summary.counts()
+    meta = read_run_metadata(bag)
+    assert meta["recorded_counts"] == counts
+    assert meta["policy_sha256"] == [load_policy(pol).sha256]
+    bridge, policy = res["bridge_status"], res["policy_status"]
+    assert counts[T.STEP] == bridge["steps"] == 300
+    assert counts[T.ACTION] == policy["actions"]
+    assert counts[T.OBSERVATION] == policy["observations"]
+    assert counts[T.CLOCK] == counts[T.JOINT_STATES] == counts[T.OBSERVATION]
+    n_decoded = sum(1 for _ in iter_messages(bag, topics=[T.STEP]))
+    assert n_decoded == 300
+
+    # --- returns recomputed from the recorded rewards equal those qmlp sim printed -----------
+    a = analyze(bag)
+    assert [e["return"] for e in a.episodes] == pytest.approx(printed, abs=1e-9)
+    assert a.steps["watchdog"] == 0 and a.pairing["unanswered"] == 0
+
+    # --- parity: the same returns as in-process evaluation, same policy and seeds -------------
+    core = SimCore(ENV, env_kwargs={"max_episode_steps": 150})
+    ref = run_episodes(load_policy(pol).numpy_actor(), core, 2, seed=0)
+    np.testing.assert_allclose(printed, ref.returns, rtol=0, atol=1e-9)
+
+
+def _observations_and_actions(bag):
+    rec = read_records(bag)
+    obs = {o.stamp_ns: np.array(o.values) for o in rec.observations}
+    return rec, obs
+
+
+@pytest.mark.timeout(300)
+def test_swap_during_run_changes_actions_at_the_recorded_step(ros_domain, tmp_path):
+    pa = random_policy(tmp_path / "a.safetensors", seed=1)
+    pb = random_policy(tmp_path / "b.safetensors", seed=2)
+    bag = tmp_path / "bag"
+    p = subprocess.Popen(qmlp_cmd("sim", "--env", ENV, "--policy", str(pa), "--episodes", "1", "--max-episode-steps",
+                                  "8000", "--bag", str(bag), "--json"),
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
+                         env=os.environ | {"PYTHONUNBUFFERED": "1"}, start_new_session=True)
+    try:
+        time.sleep(3)  # let the loop run a while on policy a (8000 steps take > 8 s)
+        r = wait_for(lambda: subprocess.run(qmlp_cmd("swap", str(pb), "--timeout", "20"), capture_output=True,
+                                            text=True, timeout=60), 60, what="swap")
+        assert r.returncode == 0 and r.stdout.startswith("accepted"), r.stdout + r.stderr
+        out, _ = p.communicate(timeout=240)
+    finally:
+        if p.poll() is None:
+            os.kill(p.pid, signal.SIGINT)
+            p.wait(timeout=30)
+    assert p.returncode == 0, out
+    rec, obs = _observations_and_actions(bag)
+    swaps = [m.value for m in rec.active_policy if m.value.get("swaps")]
+    assert len(swaps) == 1, "the swap is in the bag"
+    since = swaps[0]["since_stamp_ns"]
+    act_a, act_b = load_policy(pa).numpy_actor(), load_policy(pb).numpy_actor()
+    before = after = 0
+    for s in rec.steps:  # every applied action answers its own observation: no step missed
+        assert s.flags == 0 and s.action_stamp_ns is not None
+        x = obs[s.action_stamp_ns].astype(np.float32)
+        want = (act_a if s.action_stamp_ns < since else act_b)(x)
+        np.testing.assert_array_equal(np.array(s.action), want.astype(np.float64))
+        before += s.action_stamp_ns < since
+        after += s.action_stamp_ns >= since
+    assert before > 10 and after > 10 and before + after == 8000
+    assert analyze(bag).swaps[0]["effect"]["delay_steps"] == 0
+
+
+@pytest.mark.timeout(200)
+def test_sigint_gives_finished_bag(ros_domain, tmp_path):
+    pol = random_policy(tmp_path / "p.safetensors", seed=3)
+    bag = tmp_path / "bag"
+    p = subprocess.Popen(qmlp_cmd("sim", "--env", ENV, "--policy", str(pol), "--episodes", "50", "--bag", str(bag)),
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
+                         env=os.environ | {"PYTHONUNBUFFERED": "1"}, start_new_session=True)
+    try:
+        wait_for(lambda: (bag / "metadata.yaml").exists() or any(bag.glob("*.mcap")), 60, what="the bag")
+        time.sleep(6)
+        os.kill(p.pid, signal.SIGINT)
+        out, _ = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait(timeout=10)
+    assert p.returncode != 0 and "interrupted" in out, out
+    summary = read_summary(bag)  # a complete file: summary and statistics present
+    assert summary.counts()[T.STEP] > 0
+    assert (bag / "metadata.yaml").is_file()
+    assert read_run_metadata(bag)["recorded_counts"][T.STEP] == summary.counts()[T.STEP]
