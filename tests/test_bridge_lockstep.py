@@ -280,3 +280,29 @@ def test_bad_start_exits_2_with_the_reason(procs):
     assert "drop_prob must be in [0, 1], got 3" in out or "rate_factor must be a number" in out, out
     env = procs.start(qmlp_cmd("bridge", "--env", "HalfCheeta-v5"), "env")
     assert env.wait(30) == 2 and "did you mean HalfCheetah" in env.output()
+
+
+@pytest.mark.timeout(60)
+def test_garbage_actions_never_crash_the_bridge(procs, client):
+    from sim_bridge.responder import Reply
+
+    rng = np.random.default_rng(0)
+    specials = np.array([np.nan, np.inf, -np.inf, 1e300, -1e300, 0.0, 5.0])
+
+    def answer(ns, obs):
+        out = []
+        for _ in range(4):
+            a = rng.choice(specials, size=int(rng.integers(0, 10)))
+            stamp = int(ns + rng.choice([0, -DT_NS, DT_NS, 10**15, -ns]))
+            out.append(Reply(a, stamp))
+        return [*out, Reply(rng.uniform(-1, 1, 6))]
+
+    me = client(answer)
+    bridge = procs.start(bridge_cmd(200, episodes=1, watchdog_timeout=0.3), "bridge")
+    me.connect()
+    me.spin_until(lambda: me.status.get("state") == "done", 40, "the bridge to finish")
+    finished(bridge)
+    st = me.status
+    applied = np.array(me.applied)
+    assert len(applied) == 200 and np.all(np.isfinite(applied)) and np.all(np.abs(applied) <= 1.0)
+    assert st["rejected"] + st["stale"] + st["clipped"] > 200 and st["steps"] == 200, st

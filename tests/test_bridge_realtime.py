@@ -108,3 +108,20 @@ def test_mode_switches_at_runtime(procs, client):  # noqa: F811
     me.spin_until(lambda: me.status.get("state") == "stopped", 5, "the last status")
     st = me.status
     assert st["watchdog"] == 0 and st["stale"] == 0, st
+
+
+@pytest.mark.timeout(60)
+def test_period_jitter_spreads_the_ticks(procs, client):  # noqa: F811
+    me = client(lambda ns, obs: np.zeros(6))
+    n, period, j = 200, 0.02, 0.25
+    bridge = procs.start(bridge_cmd(n, mode="realtime", rate_factor=0.4, period_jitter=j, episodes=1), "bridge")
+    me.connect()
+    me.spin_until(lambda: me.status.get("state") == "done", 40, "the bridge to finish")
+    finished(bridge)
+    gaps = np.diff(me.step_wall)
+    expected_std = period * j * np.sqrt(2 / 3)  # difference of two U(-jP, jP) offsets
+    print(f"\njitter {j}: tick gap mean {gaps.mean() * 1e3:.2f} ms, std {gaps.std() * 1e3:.2f} ms "
+          f"(expected {expected_std * 1e3:.2f} ms)")
+    assert gaps.mean() == pytest.approx(period, rel=0.05)
+    assert 0.7 * expected_std < gaps.std() < 2.0 * expected_std
+    assert me.status["period_error_ms"]["p50"] < 1.0  # jittered ticks still start on their schedule
