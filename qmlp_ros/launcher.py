@@ -91,7 +91,7 @@ def part_commands(cfg: SimConfig, meta: dict) -> dict[str, list[str]]:
         out["recorder"] = rec
     out["policy_node"] = py + ["policy-node", "--policy", cfg.policy, "--env", cfg.env]
     params = {"mode": cfg.mode, "seed": cfg.seed, "episodes": cfg.episodes, "rate_factor": float(cfg.rate_factor),
-              "watchdog_timeout": float(cfg.watchdog_timeout)}
+              "watchdog_timeout": float(cfg.watchdog_timeout), "wait_for_recorder": bool(cfg.bag)}
     if cfg.max_episode_steps:
         params["max_episode_steps"] = cfg.max_episode_steps
     params.update(cfg.perturbations)

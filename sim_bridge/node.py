@@ -88,6 +88,7 @@ period_error_ms {n, p50, p90, p99, max} (tick time minus its scheduled time, las
 | perturb_seed         | int          | 0           | seed of dynamics, drop and jitter draws |
 | pause_step_count     | int          | 1           | steps per /qmlp/step_once |
 | wait_for_policy      | bool         | true        | at start, wait for a policy's endpoints (read at start) |
+| wait_for_recorder    | bool         | false       | at start, also wait for a second subscriber of every per-step topic (qmlp sim sets it when recording) |
 Noise sigmas, latency, drop and jitter act from the next step; dynamics ranges and
 perturb_seed from the next reset; mode and rate_factor restart the realtime schedule.
 
@@ -408,7 +409,11 @@ class BridgeNode(Node):
         """
         logged = False
         while not (self.stop_requested or self.done) and self.context.ok():
-            if self.pub_obs.get_subscription_count() and self.sub_action.get_publisher_count():
+            ready = self.pub_obs.get_subscription_count() and self.sub_action.get_publisher_count()
+            if ready and self.cfg.wait_for_recorder:
+                ready = self.pub_obs.get_subscription_count() >= 2 and all(
+                    p.get_subscription_count() for p in (self.pub_clock, self.pub_joints, self.pub_step))
+            if ready:
                 break
             if not logged:
                 self.get_logger().info(f"waiting for a policy (a subscriber of {self.pub_obs.topic_name} "

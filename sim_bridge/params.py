@@ -66,6 +66,10 @@ class BridgeConfig:
     wait_for_policy: bool = True
     """at start, wait until /qmlp/observation has a subscriber and /qmlp/action a publisher
     (both modes), so the first observations are not lost to DDS discovery"""
+    wait_for_recorder: bool = False
+    """at start, also wait until every per-step topic (/clock, /joint_states, /qmlp/observation,
+    /qmlp/step) has a subscriber besides the policy: set by `qmlp sim` when it records, so the
+    recording starts with the first message"""
 
     @property
     def dynamics(self) -> DynamicsRanges:

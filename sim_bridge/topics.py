@@ -38,8 +38,11 @@ SRV_STEP = "/qmlp/step_once"  # std_srvs/Trigger: while paused, advance `pause_s
 
 STEP_FIELDS = ("reward", "terminated", "truncated", "episode", "step", "action_stamp", "flags")
 """`/qmlp/step` JointState.name, in order; JointState.position holds the values.
-action_stamp: stamp (float seconds) of the observation whose action was applied, NaN if
-the watchdog's safe action was applied instead."""
+action_stamp: stamp (float seconds) of the observation whose action was applied; NaN when
+the applied action answers no observation (the watchdog's safe action, the action-latency
+line filling at an episode's start, a drop at an episode's start). Under action latency
+action_stamp and flags travel with the action, i.e. describe the one applied, chosen k
+steps earlier."""
 
 # Bit flags in STEP_FIELDS["flags"].
 FLAG_LATE = 1  # realtime: the applied action answered an older observation than the latest
