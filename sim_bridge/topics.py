@@ -75,9 +75,9 @@ QOS_DOC = {
 
 TOPICS = (
     TopicSpec(CLOCK, "rosgraph_msgs/msg/Clock", "clock", "every env step and reset", "sim time", "bridge"),
-    TopicSpec(JOINT_STATES, "sensor_msgs/msg/JointState", "loop", "every env step",
+    TopicSpec(JOINT_STATES, "sensor_msgs/msg/JointState", "loop", "every env step and reset",
               "rad or m, rad/s or m/s, N or N m (MuJoCo joints)", "bridge"),
-    TopicSpec(OBSERVATION, "sensor_msgs/msg/JointState", "loop", "every env step",
+    TopicSpec(OBSERVATION, "sensor_msgs/msg/JointState", "loop", "every env step and reset",
               "position = the env's observation vector, its units", "bridge"),
     TopicSpec(ACTION, "sensor_msgs/msg/JointState", "loop", "one per observation",
               "effort = the action vector, the env's action units", "policy node"),
@@ -85,7 +85,7 @@ TOPICS = (
               "position = STEP_FIELDS values; effort = applied action", "bridge"),
     TopicSpec(EPISODE, "std_msgs/msg/String", "events", "per episode start and end", "JSON", "bridge"),
     TopicSpec(PERTURBATIONS, "std_msgs/msg/String", "latched", "at start and on every change", "JSON", "bridge"),
-    TopicSpec(BRIDGE_STATUS, "std_msgs/msg/String", "latched", "1 Hz and at exit", "JSON counters", "bridge"),
+    TopicSpec(BRIDGE_STATUS, "std_msgs/msg/String", "latched", "1 Hz, on pause and at exit", "JSON counters", "bridge"),
     TopicSpec(ACTIVE_POLICY, "std_msgs/msg/String", "latched", "at start and on every swap", "JSON", "policy node"),
     TopicSpec(POLICY_STATUS, "std_msgs/msg/String", "latched", "1 Hz and at exit", "JSON counters", "policy node"),
 )
@@ -99,6 +99,14 @@ def qos(kind: str):
     durability = DurabilityPolicy.TRANSIENT_LOCAL if kind in ("latched", "events") else DurabilityPolicy.VOLATILE
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
                       durability=durability)
+
+
+def markdown_table() -> str:
+    """The README's topic table, written from TOPICS and QOS_DOC (a test keeps them equal)."""
+    rows = ["| topic | type | QoS | rate | units / content | publisher |", "|---|---|---|---|---|---|"]
+    rows += [f"| `{t.name}` | {t.type} | {t.qos} | {t.rate} | {t.units} | {t.publisher} |" for t in TOPICS]
+    rows += [""] + [f"- **{k}**: {v}" for k, v in QOS_DOC.items()]
+    return "\n".join(rows)
 
 
 def topic(name: str) -> TopicSpec:
