@@ -162,63 +162,147 @@ def _stop(p: subprocess.Popen, timeout: float) -> int:
     return p.returncode
 
 
+class SimRun:
+    """A started loop whose parts can be watched and disturbed while it runs (scenario tests).
+
+        with SimRun(cfg) as run:           # starts recorder, policy node, bridge
+            run.pids                       # {"recorder": 1234, "policy_node": ..., "bridge": ...}
+            run.wait_for(lambda ev: len(ev) >= 1, timeout=60)   # on /qmlp/episode end events
+            run.kill("policy_node")        # expected: not reported as a failure
+            res = run.wait()               # SimResult, once the bridge has finished
+
+    Leaving the `with` block (or calling `stop()`) stops every part still running, by PID,
+    bridge first and recorder last, as `run_sim` does.
+    """
+
+    def __init__(self, cfg: SimConfig, *, on_episode=None, meta: dict | None = None) -> None:
+        ensure_local_discovery()
+        self.cfg = cfg
+        self.meta = dict(meta or {}) | {
+            "env": cfg.env, "seed": cfg.seed, "mode": cfg.mode, "episodes": cfg.episodes,
+            "rate_factor": cfg.rate_factor, "watchdog_timeout": cfg.watchdog_timeout, "policy": cfg.policy,
+            "perturbations": json.dumps(cfg.perturbations, sort_keys=True)}
+        self.log_dir = Path(cfg.log_dir or (Path(cfg.bag).parent / f".{Path(cfg.bag).name}-logs" if cfg.bag else
+                                            Path(os.environ.get("TMPDIR", "/tmp")) / f"qmlp-sim-{os.getpid()}"))
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, str] = {}
+        self.failures: list[str] = []
+        self.killed: set[str] = set()
+        """parts stopped on purpose (`kill`): their exit is no failure"""
+        self._codes: dict[str, int | None] | None = None
+        self._interrupted = False
+        self._cond = threading.Condition()
+        self.monitor = Monitor()
+
+        def episode_end(e: dict) -> None:
+            with self._cond:
+                self._cond.notify_all()
+            if on_episode:
+                on_episode(e)
+
+        self.monitor.on_episode_end = episode_end
+        env = child_env(PYTHONUNBUFFERED="1")
+        try:
+            for name, argv in part_commands(cfg, self.meta).items():
+                self.logs[name] = str(self.log_dir / f"{name}.log")
+                with open(self.logs[name], "wb") as log:
+                    self.procs[name] = subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                                        start_new_session=True)
+        except BaseException:
+            self.stop()
+            raise
+        self._deadline = time.monotonic() + cfg.timeout
+
+    def __enter__(self) -> SimRun:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def pids(self) -> dict[str, int]:
+        """PID of each part, by name (recorder, policy_node, bridge)."""
+        return {name: p.pid for name, p in self.procs.items()}
+
+    @property
+    def episode_ends(self) -> list[dict]:
+        """The bridge's /qmlp/episode end events received so far."""
+        return [e for e in list(self.monitor.events) if e.get("event") == "end"]
+
+    def wait_for(self, pred, timeout: float) -> None:
+        """Block until pred(episode_ends) is true; TimeoutError after `timeout` s or if the bridge exits first."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not pred(self.episode_ends):
+                left = deadline - time.monotonic()
+                if left <= 0 or self.procs["bridge"].poll() is not None:
+                    raise TimeoutError(f"condition on the episode events not met within {timeout:g} s "
+                                       f"({len(self.episode_ends)} episodes ended; logs in {self.log_dir})")
+                self._cond.wait(min(left, 0.05))
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        """Send `sig` to one part (by its PID); its exit then counts as expected."""
+        if name not in self.procs:
+            raise KeyError(f"no part {name!r}; parts: {', '.join(self.procs)}")
+        self.killed.add(name)
+        if self.procs[name].poll() is None:
+            os.kill(self.procs[name].pid, sig)
+
+    def wait(self) -> SimResult:
+        """Wait for the bridge to finish its episodes (or Ctrl-C / timeout), stop the rest, summarise."""
+        try:
+            bridge = self.procs["bridge"]
+            while bridge.poll() is None:
+                for name, p in self.procs.items():
+                    if name not in ("bridge", *self.killed) and p.poll() is not None:
+                        self.failures.append(f"{name} exited early with status {p.returncode} "
+                                             f"(log: {self.logs[name]})")
+                if self.failures:
+                    break
+                if time.monotonic() > self._deadline:
+                    self.failures.append(f"timed out after {self.cfg.timeout:g} s")
+                    break
+                time.sleep(0.05)
+        except KeyboardInterrupt:
+            self._interrupted = True
+            self.failures.append("interrupted (Ctrl-C)")
+        finally:
+            self.stop()
+        return self.result()
+
+    def stop(self) -> None:
+        """Stop every part still running, by PID: bridge, policy node, recorder last (idempotent)."""
+        if self._codes is not None:
+            return
+        self._codes = {}
+        try:
+            for name in ("bridge", "policy_node", "recorder"):
+                if name in self.procs:
+                    self._codes[name] = _stop(self.procs[name], 20 if name == "recorder" else 10)
+            time.sleep(0.2)  # let the monitor take the last latched status
+        finally:
+            self.monitor.close()
+
+    def result(self) -> SimResult:
+        """The run's summary (after `stop`/`wait`)."""
+        codes, failures, cfg = self._codes or {}, list(self.failures), self.cfg
+        if not self._interrupted:
+            if codes.get("bridge") not in (0, None):
+                failures.append(f"bridge exited with status {codes['bridge']} (log: {self.logs['bridge']})")
+            for name in ("policy_node", "recorder"):
+                if name in codes and name not in self.killed and codes[name] not in (0, -signal.SIGINT):
+                    failures.append(f"{name} exited with status {codes[name]} (log: {self.logs[name]})")
+        st = self.monitor.bridge_status
+        # the bridge's own clock: env steps over wall seconds since its first episode began
+        sps = st["steps"] / st["elapsed_s"] if st.get("elapsed_s") and st.get("steps") else None
+        episodes = [{k: v for k, v in e.items() if not k.startswith("_")} for e in self.episode_ends]
+        if not failures and len(episodes) < cfg.episodes:
+            failures.append(f"{len(episodes)} of {cfg.episodes} episodes reported")
+        return SimResult(not failures, episodes, sps, self.monitor.policy_status, self.monitor.bridge_status,
+                         cfg.bag, failures, dict(self.logs))
+
+
 def run_sim(cfg: SimConfig, *, on_episode=None, meta: dict | None = None) -> SimResult:
     """Run the loop to completion (or Ctrl-C / timeout); never leaves a child running."""
-    ensure_local_discovery()
-    meta = dict(meta or {}) | {"env": cfg.env, "seed": cfg.seed, "mode": cfg.mode, "episodes": cfg.episodes,
-                               "rate_factor": cfg.rate_factor, "watchdog_timeout": cfg.watchdog_timeout,
-                               "policy": cfg.policy, "perturbations": json.dumps(cfg.perturbations, sort_keys=True)}
-    log_dir = Path(cfg.log_dir or (Path(cfg.bag).parent / f".{Path(cfg.bag).name}-logs" if cfg.bag else
-                                   Path(os.environ.get("TMPDIR", "/tmp")) / f"qmlp-sim-{os.getpid()}"))
-    log_dir.mkdir(parents=True, exist_ok=True)
-    env = child_env(PYTHONUNBUFFERED="1")
-    monitor = Monitor()
-    monitor.on_episode_end = on_episode
-    procs: dict[str, subprocess.Popen] = {}
-    logs: dict[str, str] = {}
-    failures: list[str] = []
-    interrupted = False
-    try:
-        for name, argv in part_commands(cfg, meta).items():
-            logs[name] = str(log_dir / f"{name}.log")
-            with open(logs[name], "wb") as log:
-                procs[name] = subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                               start_new_session=True)
-        deadline = time.monotonic() + cfg.timeout
-        bridge = procs["bridge"]
-        while bridge.poll() is None:
-            for name, p in procs.items():
-                if name != "bridge" and p.poll() is not None:
-                    failures.append(f"{name} exited early with status {p.returncode} (log: {logs[name]})")
-            if failures:
-                break
-            if time.monotonic() > deadline:
-                failures.append(f"timed out after {cfg.timeout:g} s")
-                break
-            time.sleep(0.05)
-    except KeyboardInterrupt:
-        interrupted = True
-        failures.append("interrupted (Ctrl-C)")
-    finally:
-        # bridge first (no more messages), then the policy node, the recorder last
-        codes = {}
-        for name in ("bridge", "policy_node", "recorder"):
-            if name in procs:
-                codes[name] = _stop(procs[name], 20 if name == "recorder" else 10)
-        time.sleep(0.2)  # let the monitor take the last latched status
-        monitor.close()
-    if not interrupted:
-        if codes.get("bridge") not in (0, None):
-            failures.append(f"bridge exited with status {codes['bridge']} (log: {logs['bridge']})")
-        for name in ("policy_node", "recorder"):
-            if name in codes and codes[name] not in (0, -signal.SIGINT):
-                failures.append(f"{name} exited with status {codes[name]} (log: {logs[name]})")
-    ends = [e for e in monitor.events if e.get("event") == "end"]
-    st = monitor.bridge_status
-    # the bridge's own clock: env steps over wall seconds since its first episode began
-    sps = st["steps"] / st["elapsed_s"] if st.get("elapsed_s") and st.get("steps") else None
-    episodes = [{k: v for k, v in e.items() if not k.startswith("_")} for e in ends]
-    if not failures and len(episodes) < cfg.episodes:
-        failures.append(f"{len(episodes)} of {cfg.episodes} episodes reported")
-    return SimResult(not failures, episodes, sps, monitor.policy_status, monitor.bridge_status, cfg.bag, failures,
-                     logs)
+    return SimRun(cfg, on_episode=on_episode, meta=meta).wait()

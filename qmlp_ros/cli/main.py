@@ -15,6 +15,7 @@ from .errors import CLIError
 # Modules that define subcommands, in the order `qmlp --help` lists them.
 COMMAND_MODULES = [
     "qmlp_ros.cli.sim_cmd",
+    "qmlp_ros.cli.parity_cmd",
     "qmlp_ros.cli.train_cmd",
     "qmlp_ros.cli.eval_cmd",
     "qmlp_ros.cli.report_cmd",
