@@ -8,6 +8,7 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 import pytest  # noqa: E402
 
+from qmlp_ros.testing import closed_loop  # noqa: E402, F401 - the closed-loop scenario fixture
 from tests.ros_helpers import Proc, leased_domain  # noqa: E402
 
 

@@ -1,0 +1,233 @@
+"""Closed-loop scenario tests in a few lines: the `closed_loop` pytest fixture.
+
+Register the plugin once (in a conftest.py: `pytest_plugins = ["qmlp_ros.testing"]`), then:
+
+    import pytest
+    from sim_bridge import topics as T
+
+    @pytest.mark.ros
+    @pytest.mark.timeout(120)
+    def test_cheetah_under_action_noise(closed_loop):
+        run = closed_loop("policies/shipped/HalfCheetah-v5-td3-qmlp.safetensors", env="HalfCheetah-v5",
+                          episodes=2, max_episode_steps=200, action_noise=0.1)
+        a = run.analysis                   # qmlp_ros.bag.analysis.BagAnalysis of the run's bag
+        assert a.returns["n"] == 2 and a.returns["mean"] > 500
+        assert a.latency_ms["p99"] < 50    # ms, observation to action, at the recorder
+        assert a.steps["watchdog"] == 0 and a.pairing["unanswered"] == 0
+
+    @pytest.mark.ros
+    @pytest.mark.timeout(120)
+    def test_watchdog_takes_over(closed_loop):
+        loop = closed_loop.start("my_policy.safetensors", env="HalfCheetah-v5", episodes=2,
+                                 max_episode_steps=100, watchdog_timeout=0.02)
+        loop.wait_for_episodes(1)          # the first episode ran on the policy
+        loop.kill("policy_node")           # SIGKILL by PID (loop.pids has every part's)
+        run = loop.finish()                # the bridge finishes its episodes on the safe action
+        assert run.analysis.steps["watchdog"] > 0
+
+`closed_loop(policy, env, ...)` runs the loop to the end and returns a `LoopRun`;
+`closed_loop.start(...)` returns a `RunningLoop` at once. Arguments: `env`, `episodes`,
+`mode` ("lockstep" or "realtime"), `seed`, `max_episode_steps`, `rate_factor`,
+`watchdog_timeout`, `timeout`, and perturbations as keywords or as a dict
+(`perturbations={...}`) with the bridge's parameter names (qmlp_ros.launcher.PERTURBATION_PARAMS:
+action_noise, obs_noise, obs_latency_steps, action_latency_steps, drop_prob, ...). A run that
+fails (a part crashed, fewer episodes than asked, timeout) fails the test with the parts' log
+tails, unless `check=False`. Bags go to the test's tmp_path. Every part still running at
+teardown is stopped by PID.
+
+Each test gets a ROS domain of its own from the `ros_domain` fixture. The plugin brings a
+default one (a machine-wide lease through lock files, as the project's tests do); a
+`ros_domain` fixture of your own conftest.py takes precedence.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import pytest
+
+from .launcher import PERTURBATION_PARAMS, SimConfig, SimResult, SimRun
+
+LOG_TAIL_CHARS = 2000
+LOCK_DIR = Path(os.environ.get("QMLP_DOMAIN_LOCKS", "/tmp/qmlp-ros-domain-locks"))
+DOMAIN_RANGE = range(20, 160)
+
+
+@dataclass
+class LoopRun:
+    """A finished closed-loop run: the launcher's result and its bag, analysed on first use."""
+
+    result: SimResult
+    bag: Path
+    pids: dict[str, int]
+    config: SimConfig
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.result.ok
+
+    @cached_property
+    def analysis(self):
+        """qmlp_ros.bag.analysis.BagAnalysis of the bag (returns, latency, flags, pairing, ...)."""
+        from .bag.analysis import analyze
+
+        return analyze(self.bag)
+
+    @property
+    def records(self):
+        """The decoded records of the bag (steps, observations, actions, events)."""
+        return self.analysis.records
+
+    @property
+    def lags(self):
+        """Per applied step, how many steps old the answered observation was (bag.analysis.step_lags)."""
+        return self.analysis.lags
+
+    @property
+    def returns(self) -> list[float]:
+        """Returns of the complete episodes, recomputed from the bag's recorded rewards."""
+        return [e["return"] for e in self.analysis.episodes if e["end"] in ("terminated", "truncated")]
+
+    def log_tails(self) -> str:
+        out = []
+        for name, path in self.result.logs.items():
+            try:
+                text = Path(path).read_text(errors="replace")
+            except OSError:
+                continue
+            out.append(f"--- {name} ({path}) ---\n{text[-LOG_TAIL_CHARS:]}")
+        return "\n".join(out)
+
+
+class RunningLoop:
+    """A loop that is running: its parts' PIDs, episode events so far, and ways to disturb it."""
+
+    def __init__(self, sim: SimRun, bag: Path, check: bool) -> None:
+        self.sim, self.bag, self.check = sim, bag, check
+        self.run: LoopRun | None = None
+
+    @property
+    def pids(self) -> dict[str, int]:
+        """{"recorder": pid, "policy_node": pid, "bridge": pid}"""
+        return self.sim.pids
+
+    @property
+    def episode_ends(self) -> list[dict]:
+        """The bridge's /qmlp/episode end events so far (return, length, reason, ...)."""
+        return self.sim.episode_ends
+
+    def wait_for_episodes(self, n: int, timeout: float = 120.0) -> None:
+        """Block until `n` episodes have ended (pytest.fail on timeout or an early bridge exit)."""
+        try:
+            self.sim.wait_for(lambda ends: len(ends) >= n, timeout)
+        except TimeoutError as e:
+            pytest.fail(str(e))
+
+    def kill(self, part: str, sig: int | None = None) -> None:
+        """Send `sig` (default SIGKILL) to one part by PID; its exit is then not a failure."""
+        import signal
+
+        self.sim.kill(part, signal.SIGKILL if sig is None else sig)
+
+    def finish(self) -> LoopRun:
+        """Wait for the bridge to finish, stop the rest; the run (fails the test if it failed and check)."""
+        if self.run is None:
+            res = self.sim.wait()
+            self.run = LoopRun(res, self.bag, self.sim.pids, self.sim.cfg)
+            if self.check and not res.ok:
+                pytest.fail("closed loop failed: " + "; ".join(res.failures) + "\n" + self.run.log_tails())
+        return self.run
+
+    def stop(self) -> None:
+        self.sim.stop()
+
+
+class ClosedLoop:
+    """The `closed_loop` fixture's value: call it to run a loop, or `.start(...)` it."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        self.tmp_path = tmp_path
+        self.running: list[RunningLoop] = []
+
+    def start(self, policy: str | Path, env: str | None = None, *, episodes: int = 1, mode: str = "lockstep",
+              seed: int = 0, max_episode_steps: int = 0, rate_factor: float = 1.0, watchdog_timeout: float = 1.0,
+              perturbations: dict | None = None, timeout: float = 300.0, check: bool = True,
+              **perturbation_kw) -> RunningLoop:
+        """Start recorder, policy node and bridge; return at once (see the module docstring)."""
+        pert = dict(perturbations or {}) | perturbation_kw
+        unknown = sorted(set(pert) - set(PERTURBATION_PARAMS))
+        if unknown:
+            raise TypeError(f"unknown perturbation(s) {unknown}; the bridge knows {list(PERTURBATION_PARAMS)}")
+        if env is None:
+            from policies.policy_file import load_policy
+
+            env = load_policy(policy).card.env_id
+        n = len(self.running)
+        bag = self.tmp_path / f"loop{n}-bag"
+        cfg = SimConfig(env=env, policy=str(Path(policy).resolve()), episodes=episodes, mode=mode, seed=seed,
+                        bag=str(bag), rate_factor=rate_factor, watchdog_timeout=watchdog_timeout,
+                        perturbations=pert, max_episode_steps=max_episode_steps, timeout=timeout,
+                        log_dir=str(self.tmp_path / f"loop{n}-logs"))
+        loop = RunningLoop(SimRun(cfg, meta={"purpose": "scenario test"}), bag, check)
+        self.running.append(loop)
+        return loop
+
+    def __call__(self, policy: str | Path, env: str | None = None, **kw) -> LoopRun:
+        """Run a loop to its end (same arguments as `start`) and return the finished run."""
+        return self.start(policy, env, **kw).finish()
+
+    def close(self) -> None:
+        for loop in reversed(self.running):
+            loop.stop()
+
+
+@contextlib.contextmanager
+def _leased_domain():
+    """A ROS_DOMAIN_ID no other live process holds (lock files), set in os.environ meanwhile."""
+    LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    domains = list(DOMAIN_RANGE)
+    start = os.getpid() % len(domains)
+    for d in domains[start:] + domains[:start]:
+        f = open(LOCK_DIR / f"{d}.lock", "w")  # noqa: SIM115 - held for the lease's lifetime
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.close()
+            continue
+        old = os.environ.get("ROS_DOMAIN_ID")
+        os.environ["ROS_DOMAIN_ID"] = str(d)
+        try:
+            yield d
+        finally:
+            if old is None:
+                os.environ.pop("ROS_DOMAIN_ID", None)
+            else:
+                os.environ["ROS_DOMAIN_ID"] = old
+            fcntl.flock(f, fcntl.LOCK_UN)
+            f.close()
+        return
+    raise RuntimeError(f"no free ROS_DOMAIN_ID in {DOMAIN_RANGE}")
+
+
+@pytest.fixture
+def ros_domain():
+    """A ROS_DOMAIN_ID of this test's own (overridden by a conftest.py fixture of the same name)."""
+    with _leased_domain() as d:
+        yield d
+
+
+@pytest.fixture
+def closed_loop(ros_domain, tmp_path):
+    """Start closed loops (bridge + policy node + recorder) in this test's ROS domain; see qmlp_ros.testing."""
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    loops = ClosedLoop(tmp_path)
+    try:
+        yield loops
+    finally:
+        loops.close()
