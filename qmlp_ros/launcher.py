@@ -91,7 +91,9 @@ def part_commands(cfg: SimConfig, meta: dict) -> dict[str, list[str]]:
         out["recorder"] = rec
     out["policy_node"] = py + ["policy-node", "--policy", cfg.policy, "--env", cfg.env]
     params = {"mode": cfg.mode, "seed": cfg.seed, "episodes": cfg.episodes, "rate_factor": float(cfg.rate_factor),
-              "watchdog_timeout": float(cfg.watchdog_timeout), "wait_for_recorder": bool(cfg.bag)}
+              "watchdog_timeout": float(cfg.watchdog_timeout), "wait_for_recorder": bool(cfg.bag),
+              # the launcher's monitor (and the recorder) must hear the episode events of even a short run
+              "wait_for_event_subscribers": 2 if cfg.bag else 1}
     if cfg.max_episode_steps:
         params["max_episode_steps"] = cfg.max_episode_steps
     params.update(cfg.perturbations)

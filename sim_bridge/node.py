@@ -89,6 +89,7 @@ period_error_ms {n, p50, p90, p99, max} (tick time minus its scheduled time, las
 | pause_step_count     | int          | 1           | steps per /qmlp/step_once |
 | wait_for_policy      | bool         | true        | at start, wait for a policy's endpoints (read at start) |
 | wait_for_recorder    | bool         | false       | at start, also wait for a second subscriber of every per-step topic (qmlp sim sets it when recording) |
+| wait_for_event_subscribers | int    | 0           | at start, also wait until /qmlp/episode has this many subscribers (qmlp sim: its monitor + the recorder) |
 Noise sigmas, latency, drop and jitter act from the next step; dynamics ranges and
 perturb_seed from the next reset; mode and rate_factor restart the realtime schedule.
 
@@ -413,6 +414,8 @@ class BridgeNode(Node):
             if ready and self.cfg.wait_for_recorder:
                 ready = self.pub_obs.get_subscription_count() >= 2 and all(
                     p.get_subscription_count() for p in (self.pub_clock, self.pub_joints, self.pub_step))
+            if ready and self.cfg.wait_for_event_subscribers:
+                ready = self.pub_episode.get_subscription_count() >= self.cfg.wait_for_event_subscribers
             if ready:
                 break
             if not logged:

@@ -70,6 +70,9 @@ class BridgeConfig:
     """at start, also wait until every per-step topic (/clock, /joint_states, /qmlp/observation,
     /qmlp/step) has a subscriber besides the policy: set by `qmlp sim` when it records, so the
     recording starts with the first message"""
+    wait_for_event_subscribers: int = 0
+    """at start, also wait until /qmlp/episode has this many subscribers: `qmlp sim` sets it so
+    that its own monitor (and the recorder) hear every episode event of a short run"""
 
     @property
     def dynamics(self) -> DynamicsRanges:
@@ -184,7 +187,7 @@ def problems(cfg: BridgeConfig, env: EnvLimits) -> list[str]:
         v = getattr(cfg, name)
         if not (math.isfinite(v) and v >= 0):
             out.append(f"{name} must be a sigma >= 0, got {v:g}")
-    for name in ("obs_latency_steps", "action_latency_steps"):
+    for name in ("obs_latency_steps", "action_latency_steps", "wait_for_event_subscribers"):
         if getattr(cfg, name) < 0:
             out.append(f"{name} must be >= 0, got {getattr(cfg, name)}")
     for name in ("obs_latency_ms", "action_latency_ms"):
