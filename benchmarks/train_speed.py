@@ -9,13 +9,14 @@ SAC: automatic entropy tuning from alpha 1, target entropy -|A|). The actor is t
 MLP on both sides (SB3's MlpPolicy); this project's Q-MLP actor (paper preset) is an extra row.
 Both start with `--warmup` steps of uniform-random actions (learning starts there) and are
 then timed over `--steps` env steps: the whole loop (act, env step, store, sample, update),
-no evaluation. torch runs on 1 thread on both sides (2 threads are slower on this machine).
+no evaluation. torch runs on 1 thread on both sides (2 threads are slower on this machine;
+--sb3-threads changes SB3's).
 
 Seed-batched training (`--seeds K`, default 5) is compared with separate runs on both cores:
   separate: two single-seed processes at once, aggregate = sum of their steps/s (the steady
             state of running K runs two at a time, without the tail of a last lone run);
   batched:  the K seeds split over two processes at once (e.g. 3 + 2), aggregate = sum of
-            seeds x steps/s; and all K seeds in one process with 2 torch threads.
+            seeds x steps/s (--two-threads: also all K seeds in one process on 2 torch threads).
 and on one core: one batched process of K seeds against one single-seed process, alone.
 
 Also: peak RSS of a run whose 1M-transition buffer is full (every page touched), and the
@@ -66,9 +67,15 @@ def ours_config(algo: str, actor: str, warmup: int, steps: int, buffer: int, thr
                        buffer_size=buffer, threads=threads, **extra)
 
 
-def timed_window(marks: list[tuple[int, float]], warmup: int, steps: int) -> float:
-    d = dict(marks)
-    return steps / (d[warmup + steps] - d[warmup])
+def mark(t: int) -> tuple[int, float, float]:
+    return t, time.perf_counter(), time.process_time()
+
+
+def timed_window(marks: list[tuple[int, float, float]], warmup: int, steps: int) -> dict:
+    """steps/s of wall time, and steps per CPU-second of this process (less sensitive to other load)."""
+    d = {t: (w, c) for t, w, c in marks}
+    (w0, c0), (w1, c1) = d[warmup], d[warmup + steps]
+    return {"steps_per_s": steps / (w1 - w0), "steps_per_cpu_s": steps / (c1 - c0)}
 
 
 def worker_ours(a) -> dict:
@@ -79,10 +86,10 @@ def worker_ours(a) -> dict:
     cfg = ours_config(a.algo, a.actor, a.warmup, a.steps, a.buffer)
 
     class Timed(Trainer):
-        marks: list[tuple[int, float]] = []
+        marks: list[tuple[int, float, float]] = []
 
         def _evaluate(self) -> None:  # no evaluation: only note the time at every eval_every steps
-            self.marks.append((self.t, time.perf_counter()))
+            self.marks.append(mark(self.t))
 
     with tempfile.TemporaryDirectory() as d:
         tr = Timed(cfg, d, progress_bar=False, log=lambda *x, **k: None)
@@ -91,7 +98,7 @@ def worker_ours(a) -> dict:
             tr.buffer.total = cfg.buffer_size
             tr.buffer.saved = [cfg.buffer_size]
         tr.run()
-        return {"steps_per_s": timed_window(tr.marks, a.warmup, a.steps), "peak_rss_mb": peak_rss_mb()}
+        return {**timed_window(tr.marks, a.warmup, a.steps), "peak_rss_mb": peak_rss_mb()}
 
 
 def worker_batched(a) -> dict:
@@ -102,16 +109,17 @@ def worker_batched(a) -> dict:
     cfg = ours_config(a.algo, a.actor, a.warmup, a.steps, a.buffer, a.threads)
 
     class Timed(BatchedTrainer):
-        marks: list[tuple[int, float]] = []
+        marks: list[tuple[int, float, float]] = []
 
         def _evaluate(self) -> None:
-            self.marks.append((self.t, time.perf_counter()))
+            self.marks.append(mark(self.t))
 
     seeds = list(range(a.first_seed, a.first_seed + a.k))
     with tempfile.TemporaryDirectory() as d:
         Timed(cfg, seeds, [Path(d) / f"s{s}" for s in seeds], log=lambda *x, **k: None).run()
         per_seed = timed_window(Timed.marks, a.warmup, a.steps)
-        return {"steps_per_s": per_seed * a.k, "per_seed": per_seed, "peak_rss_mb": peak_rss_mb()}
+        return {"steps_per_s": per_seed["steps_per_s"] * a.k, "steps_per_cpu_s": per_seed["steps_per_cpu_s"] * a.k,
+                "per_seed": per_seed["steps_per_s"], "peak_rss_mb": peak_rss_mb()}
 
 
 def worker_sb3(a) -> dict:
@@ -124,7 +132,7 @@ def worker_sb3(a) -> dict:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.noise import NormalActionNoise
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(a.sb3_threads)
     warnings.simplefilter("ignore")
     env = gym.make(ENV)
     common = dict(learning_rate=3e-4, buffer_size=a.buffer, learning_starts=a.warmup, batch_size=100, tau=0.005,
@@ -136,16 +144,16 @@ def worker_sb3(a) -> dict:
                     action_noise=NormalActionNoise(np.zeros(n), 0.1 * np.ones(n)), **common)
     else:
         model = SAC("MlpPolicy", env, ent_coef="auto_1.0", target_entropy="auto", **common)
-    marks: list[tuple[int, float]] = []
+    marks: list[tuple[int, float, float]] = []
 
     class Mark(BaseCallback):
         def _on_step(self) -> bool:
             if self.num_timesteps in (a.warmup, a.warmup + a.steps):
-                marks.append((self.num_timesteps, time.perf_counter()))
+                marks.append(mark(self.num_timesteps))
             return True
 
     model.learn(total_timesteps=a.warmup + a.steps, callback=Mark())
-    return {"steps_per_s": timed_window(marks, a.warmup, a.steps), "peak_rss_mb": peak_rss_mb()}
+    return {**timed_window(marks, a.warmup, a.steps), "peak_rss_mb": peak_rss_mb()}
 
 
 def worker_alloc(a) -> dict:
@@ -204,6 +212,8 @@ def main() -> int:
     ap.add_argument("--algos", default="td3,sac")
     ap.add_argument("--no-qmlp", action="store_true", help="skip the extra Q-MLP rows")
     ap.add_argument("--no-memory", action="store_true", help="skip the full-buffer RSS runs")
+    ap.add_argument("--two-threads", action="store_true", help="also: all K seeds in 1 process on 2 torch threads")
+    ap.add_argument("--sb3-threads", type=int, default=1, help="torch threads of the SB3 runs")
     # worker arguments
     ap.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
     ap.add_argument("--algo", default="td3", help=argparse.SUPPRESS)
@@ -235,27 +245,34 @@ def main() -> int:
                 order.reverse()
             for kind, actor in order:
                 key = f"{algo} {kind} {actor}"
-                r = run_one(kind, algo=algo, actor=actor, **common)
+                extra = {"sb3_threads": a.sb3_threads} if kind == "sb3" else {}
+                r = run_one(kind, algo=algo, actor=actor, **common, **extra)
                 rows.setdefault(key, []).append(r)
-                print(f"  repeat {rep + 1}  {key:18s} {r['steps_per_s']:7.1f} steps/s  peak RSS "
-                      f"{r['peak_rss_mb']:6.0f} MB", flush=True)
+                print(f"  repeat {rep + 1}  {key:18s} {r['steps_per_s']:7.1f} steps/s  "
+                      f"{r['steps_per_cpu_s']:7.1f} steps/CPU-s  peak RSS {r['peak_rss_mb']:6.0f} MB", flush=True)
 
-    print("\n## this project vs Stable-Baselines3 (steps/s, median; ratio of medians)")
-    print("| algo | actor | this project | SB3 (MLP) | ratio | peak RSS ours / SB3 (MB) |")
-    print("|---|---|---|---|---|---|")
+    print("\n## this project vs Stable-Baselines3 (medians; ratio of medians; steps/CPU-s: per second of the "
+          "process's own CPU time)")
+    print("| algo | actor | this project steps/s | SB3 (MLP) steps/s | ratio | ratio of steps/CPU-s "
+          "| peak RSS ours / SB3 (MB) |")
+    print("|---|---|---|---|---|---|---|")
     for algo in algos:
-        sb3 = med([r["steps_per_s"] for r in rows[f"{algo} sb3 mlp"]])
-        sb3_rss = med([r["peak_rss_mb"] for r in rows[f"{algo} sb3 mlp"]])
+        sb3_rows = rows[f"{algo} sb3 mlp"]
+        sb3, sb3_cpu = med([r["steps_per_s"] for r in sb3_rows]), med([r["steps_per_cpu_s"] for r in sb3_rows])
+        sb3_rss = med([r["peak_rss_mb"] for r in sb3_rows])
         for actor in ["mlp"] + ([] if a.no_qmlp else ["qmlp"]):
-            ours = med([r["steps_per_s"] for r in rows[f"{algo} ours {actor}"]])
-            rss = med([r["peak_rss_mb"] for r in rows[f"{algo} ours {actor}"]])
-            print(f"| {algo} | {actor} | {ours:.1f} | {sb3:.1f} | {ours / sb3:.2f}x | {rss:.0f} / {sb3_rss:.0f} |")
+            ours_rows = rows[f"{algo} ours {actor}"]
+            ours, cpu = med([r["steps_per_s"] for r in ours_rows]), med([r["steps_per_cpu_s"] for r in ours_rows])
+            rss = med([r["peak_rss_mb"] for r in ours_rows])
+            print(f"| {algo} | {actor} | {ours:.1f} | {sb3:.1f} | {ours / sb3:.2f}x | {cpu / sb3_cpu:.2f}x "
+                  f"| {rss:.0f} / {sb3_rss:.0f} |")
 
     if a.seeds:
         K = a.seeds
         split = [(K + 1) // 2, K // 2] if K > 1 else [1]
         print(f"\n## seed-batched, {K} seeds, TD3 Q-MLP (paper preset), aggregate env steps/s, median")
         res: dict[str, list[float]] = {}
+        res_cpu: dict[str, list[float]] = {}
         for rep in range(a.repeats):
             ks = dict(algo="td3", actor="qmlp", **common)
             two_sep = run_together([("ours", ks), ("ours", ks)])
@@ -263,11 +280,16 @@ def main() -> int:
                                    + ([("batched", dict(ks, k=split[1], first_seed=split[0]))] if K > 1 else []))
             one_sep = run_one("ours", **ks)
             one_bat = run_one("batched", k=K, **ks)
-            two_thr = run_one("batched", k=K, threads=2, **ks)
+            two_thr = run_one("batched", k=K, threads=2, **ks) if a.two_threads else None
+            cpu = {"1 core: one separate run": one_sep["steps_per_cpu_s"],
+                   f"1 core: batched, {K} seeds in 1 process": one_bat["steps_per_cpu_s"]}
+            for k, v in cpu.items():
+                res_cpu.setdefault(k, []).append(v)
             got = {"2 cores: separate runs, 2 at a time": sum(r["steps_per_s"] for r in two_sep),
                    f"2 cores: batched, {' + '.join(map(str, split))} seeds in 2 processes":
                        sum(r["steps_per_s"] for r in two_bat),
-                   f"2 cores: batched, {K} seeds in 1 process, 2 torch threads": two_thr["steps_per_s"],
+                   **({f"2 cores: batched, {K} seeds in 1 process, 2 torch threads": two_thr["steps_per_s"]}
+                      if two_thr else {}),
                    "1 core: one separate run": one_sep["steps_per_s"],
                    f"1 core: batched, {K} seeds in 1 process": one_bat["steps_per_s"]}
             for k, v in got.items():
@@ -278,9 +300,12 @@ def main() -> int:
         print("| setting | aggregate steps/s |\n|---|---|")
         for n in names:
             print(f"| {n} | {med(res[n]):.1f} |")
-        print(f"ratio batched / separate: 2 cores {med(res[names[1]]) / med(res[names[0]]):.2f}x "
-              f"(2 threads: {med(res[names[2]]) / med(res[names[0]]):.2f}x), "
-              f"1 core {med(res[names[4]]) / med(res[names[3]]):.2f}x")
+        sep1, bat1 = "1 core: one separate run", f"1 core: batched, {K} seeds in 1 process"
+        print(f"ratio batched / separate: 2 cores {med(res[names[1]]) / med(res[names[0]]):.2f}x, "
+              f"1 core {med(res[bat1]) / med(res[sep1]):.2f}x")
+        c = list(res_cpu)
+        print(f"per CPU-second (1 core runs): separate {med(res_cpu[c[0]]):.1f}, batched {med(res_cpu[c[1]]):.1f} "
+              f"steps/CPU-s in all: {med(res_cpu[c[1]]) / med(res_cpu[c[0]]):.2f}x")
 
     if not a.no_memory:
         print("\n## memory: full 1M-transition buffer")
