@@ -28,7 +28,16 @@ from .runs import Run, RunDirError
 
 NOISE_LEVELS = {"action": (0.0, *PAPER_ACTION_NOISE), "obs": (0.0, *PAPER_OBS_NOISE)}
 """noise kind -> levels evaluated; 0.0 is the noise-free column both tables share"""
-TABLE_NAME = {"action": "Table III: action noise", "obs": "Table IV: observation noise"}
+TABLE_NAME = {"action": "Table III: action noise", "obs": "Table IV: observation noise",
+              "obs_latency": "observation latency (env steps)", "action_latency": "action latency (env steps)",
+              "drop": "observation drop probability"}
+"""table titles by kind: the paper's two, and the loop perturbations `qmlp robustness --via-ros` adds"""
+ZERO_LABEL = {"obs_latency": "none", "action_latency": "none", "drop": "none"}
+"""header of the level-0 column by kind (default "no noise")"""
+
+
+def level_label(kind: str, level: float) -> str:
+    return ZERO_LABEL.get(kind, "no noise") if level == 0 else f"{level:g}"
 
 
 class Task(NamedTuple):
@@ -146,8 +155,7 @@ def gain_rows(evals: list[NoiseEval], kind: str) -> list[GainRow]:
 
 # --- Markdown and plot ---------------------------------------------------------------------
 def gain_table(row: GainRow, kind: str) -> str:
-    head = "| MLP vs " + ACTOR_LABEL[row.actor] + " | " + " | ".join(
-        "no noise" if s == 0 else f"{s:g}" for s in row.levels) + " |"
+    head = "| MLP vs " + ACTOR_LABEL[row.actor] + " | " + " | ".join(level_label(kind, s) for s in row.levels) + " |"
     out = [head, "|---|" + "---:|" * len(row.levels)]
     for env, gains in row.per_env.items():
         out.append(f"| {env} | " + " | ".join(fmt_pct(g) for g in gains) + " |")
@@ -158,7 +166,7 @@ def gain_table(row: GainRow, kind: str) -> str:
 def returns_table(evals: list[NoiseEval], kind: str) -> str:
     means = seed_means(evals, kind)
     levels = sorted({k[3] for k in means})
-    out = ["| Environment | Algo | Actor | " + " | ".join("no noise" if s == 0 else f"{s:g}" for s in levels) + " |",
+    out = ["| Environment | Algo | Actor | " + " | ".join(level_label(kind, s) for s in levels) + " |",
            "|---|---|---|" + "---:|" * len(levels)]
     for env, algo, actor in sorted({k[:3] for k in means}):
         cells = [means.get((env, algo, actor, s)) for s in levels]
@@ -167,12 +175,14 @@ def returns_table(evals: list[NoiseEval], kind: str) -> str:
     return "\n".join(out)
 
 
-def to_markdown(evals: list[NoiseEval], episodes: int) -> str:
-    parts = ["# Noise robustness", "",
-             f"Best checkpoint of each seed, {episodes} deterministic episodes per noise level. "
-             "Gain = (actor - MLP) / |MLP| on the seed-mean returns, per environment; "
+def to_markdown(evals: list[NoiseEval], episodes: int, kinds: Iterable[str] = ("action", "obs"),
+                title: str = "Noise robustness", how: str | None = None) -> str:
+    """The gain tables (and seed-mean returns) per kind; `how` replaces the first sentence of the intro."""
+    how = how or f"Best checkpoint of each seed, {episodes} deterministic episodes per noise level."
+    parts = [f"# {title}", "",
+             f"{how} Gain = (actor - MLP) / |MLP| on the seed-mean returns, per environment; "
              "the bold row averages it over environments (the paper's Tables III and IV).", ""]
-    for kind in ("action", "obs"):
+    for kind in kinds:
         parts += [f"## {TABLE_NAME[kind]}", ""]
         rows = gain_rows(evals, kind)
         for row in rows:
@@ -215,6 +225,6 @@ def plot(evals: list[NoiseEval], out_dir: Path) -> list[Path]:
     return paths
 
 
-def to_json(evals: list[NoiseEval]) -> dict:
-    tables = {kind: [row._asdict() for row in gain_rows(evals, kind)] for kind in ("action", "obs")}
+def to_json(evals: list[NoiseEval], kinds: Iterable[str] = ("action", "obs")) -> dict:
+    tables = {kind: [row._asdict() for row in gain_rows(evals, kind)] for kind in kinds}
     return {"evaluations": [asdict(e) for e in evals], "gains": tables}
