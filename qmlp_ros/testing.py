@@ -188,7 +188,7 @@ class ClosedLoop:
 
 
 @contextlib.contextmanager
-def _leased_domain():
+def leased_domain():
     """A ROS_DOMAIN_ID no other live process holds (lock files), set in os.environ meanwhile."""
     LOCK_DIR.mkdir(parents=True, exist_ok=True)
     domains = list(DOMAIN_RANGE)
@@ -218,7 +218,7 @@ def _leased_domain():
 @pytest.fixture
 def ros_domain():
     """A ROS_DOMAIN_ID of this test's own (overridden by a conftest.py fixture of the same name)."""
-    with _leased_domain() as d:
+    with leased_domain() as d:
         yield d
 
 

@@ -1,0 +1,219 @@
+"""Loop speed: the in-process control loop against the ROS 2 loop, HalfCheetah-v5, in one run.
+
+A benchmark, not a test. Four measurements, one after another, in a ROS domain of its own:
+  in-process   SimCore.step + NumpyActor forward in one Python loop, no ROS (what `qmlp eval` runs)
+  ros-record   `qmlp sim` lockstep with the recorder: bridge + policy node + recorder processes
+  ros-bare     the same without the recorder (--no-bare skips it)
+  realtime-10x `qmlp sim --mode realtime --rate-factor 0.1` recorded: period = dt / 10 (5 ms)
+and for each ROS run: env steps/s (the bridge's own clock, and the bag's span), observation to
+action latency percentiles (the policy node's own figure, and the bag's from recorder
+reception times), and messages sent vs recorded per topic (policy_status / bridge_status
+counts against the bag's). The targets of issue 7 are checked at the end.
+
+    .venv/bin/python benchmarks/loop_speed.py                      # 3 x 1000 steps per run (~1 min)
+    .venv/bin/python benchmarks/loop_speed.py --episodes 1 --json  # shorter; JSON for scripts
+
+The policy is the shipped HalfCheetah Q-MLP if there is one, else the local training run's
+best, else a random Q-MLP of the paper's size (the loop's speed does not depend on its weights).
+Machine load matters: `uptime` is printed first; compare ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+ENV = "HalfCheetah-v5"
+CANDIDATES = [ROOT / "policies/shipped/HalfCheetah-v5-td3-qmlp.safetensors",
+              ROOT / "runs/HalfCheetah-v5-td3-qmlp-s0/best.safetensors"]
+TARGETS = {"ros_lockstep_steps_per_s": 1000.0, "policy_p99_ms": 1.0, "lost_messages": 0,
+           "realtime_within_1ms": 0.99}
+
+
+def pick_policy(tmp: Path) -> tuple[Path, str]:
+    import shutil
+
+    for c in CANDIDATES:
+        if c.is_file():
+            dst = tmp / "policy.safetensors"
+            shutil.copyfile(c, dst)  # a training run may rewrite best.safetensors meanwhile
+            return dst, str(c.relative_to(ROOT))
+    from policies.arch import ActorSpec
+    from policies.networks import make_actor
+    from policies.policy_file import PolicyCard, save_policy
+    from sim_bridge.envs import env_info
+
+    info = env_info(ENV)
+    spec = ActorSpec.build("qmlp", info.obs_dim, info.act_dim, 256, kappa=1.0)
+    net = make_actor(spec, info.action_low, info.action_high, seed=0)
+    dst = tmp / "random-qmlp.safetensors"
+    save_policy(dst, PolicyCard(ENV, spec, info.action_low, info.action_high, seed=0), net.state_dict())
+    return dst, "random Q-MLP (hidden 256, kappa 1)"
+
+
+def pct(v_ms: np.ndarray) -> dict[str, float]:
+    p50, p95, p99 = np.percentile(v_ms, [50, 95, 99])
+    return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "max": float(v_ms.max())}
+
+
+# --- in-process ------------------------------------------------------------------------------
+def in_process(policy: Path, steps: int) -> dict:
+    from policies.policy_file import load_policy
+    from sim_bridge.core import SimCore
+
+    act = load_policy(policy).numpy_actor()
+    core = SimCore(ENV)
+    fwd = np.empty(steps)
+    obs = core.reset(seed=0)
+    t0 = time.perf_counter()
+    for i in range(steps):
+        t = time.perf_counter()
+        a = act(obs.astype(np.float32))
+        fwd[i] = time.perf_counter() - t
+        r = core.step(a)
+        obs = core.reset(seed=i) if r.terminated or r.truncated else r.obs
+    wall = time.perf_counter() - t0
+    core.close()
+    return {"steps": steps, "steps_per_s": steps / wall, "forward_ms": pct(fwd * 1e3)}
+
+
+# --- through ROS -----------------------------------------------------------------------------
+def ros_run(policy: Path, tmp: Path, name: str, episodes: int, record: bool, mode: str = "lockstep",
+            rate_factor: float = 1.0, max_steps: int = 1000) -> dict:
+    from qmlp_ros.bag.analysis import analyze
+    from qmlp_ros.launcher import SimConfig, run_sim
+    from sim_bridge import topics as T
+
+    bag = tmp / name if record else None
+    res = run_sim(SimConfig(env=ENV, policy=str(policy), episodes=episodes, mode=mode, rate_factor=rate_factor,
+                            bag=str(bag) if bag else None, max_episode_steps=max_steps, timeout=600,
+                            log_dir=str(tmp / f"{name}-logs")))
+    out = {"ok": res.ok, "failures": res.failures, "steps_per_s_bridge": res.steps_per_s,
+           "policy_latency_ms": res.policy_status.get("latency_ms"),
+           "bridge": {k: res.bridge_status.get(k) for k in ("steps", "watchdog", "late", "missing", "stale",
+                                                            "overruns", "elapsed_s")}}
+    if "period_error_ms" in res.bridge_status:
+        out["bridge_period_error_ms"] = res.bridge_status["period_error_ms"]
+    if not bag:
+        return out
+    a = analyze(bag)
+    c = a.counts
+    st, ps = res.bridge_status, res.policy_status
+    n_eps = st.get("episodes", 0) + st.get("interrupted", 0)
+    # what was sent, by the senders' own counts: an observation per step and per reset, minus drops
+    obs_sent = st.get("steps", 0) + n_eps - st.get("dropped", 0)
+    sent = {T.STEP: st.get("steps"), T.OBSERVATION: obs_sent, T.CLOCK: st.get("steps", 0) + n_eps,
+            T.JOINT_STATES: st.get("steps", 0) + n_eps, T.ACTION: ps.get("actions")}
+    out["messages"] = {t: {"sent": s, "recorded": c.get(t, 0), "lost": (s - c.get(t, 0)) if s is not None else None}
+                       for t, s in sent.items()}
+    out["policy_received_observations"] = ps.get("observations")
+    out["bag_latency_ms"] = {k: a.latency_ms[k] for k in ("p50", "p95", "p99", "max")} if a.latency_ms else None
+    out["steps_per_s_bag"] = a.loop["steps_per_s"]
+    out["watchdog_steps_in_bag"] = a.steps["watchdog"]
+    if a.jitter:
+        out["jitter"] = {"within_1ms": a.jitter["within_1ms"], "abs_error_ms": a.jitter["abs_error_ms"],
+                         "nominal_period_ms": a.jitter["nominal_period_ms"]}
+    return out
+
+
+# --- report ------------------------------------------------------------------------------------
+def fmt_lat(d: dict | None) -> str:
+    return "-" if not d else " / ".join(f"{d[k]:.3f}" for k in ("p50", "p95", "p99", "max"))
+
+
+def render(r: dict) -> str:
+    L = [f"machine: {r['uptime']}  ({r['cpus']} CPUs)", f"policy: {r['policy']}", ""]
+    ip = r["in_process"]
+    L.append(f"{'run':<14} {'steps/s':>9} {'steps/s':>9}   {'obs->action ms p50/p95/p99/max':<34} {'':<34}")
+    L.append(f"{'':<14} {'(bridge)':>9} {'(bag)':>9}   {'policy node':<34} {'bag (recorder times)':<34}")
+    L.append(f"{'in-process':<14} {ip['steps_per_s']:>9,.0f} {'':>9}   {fmt_lat(ip['forward_ms']) + ' (forward)':<34}")
+    for name in ("ros_record", "ros_bare", "realtime_10x"):
+        x = r.get(name)
+        if not x:
+            continue
+        bag_sps = f"{x['steps_per_s_bag']:,.0f}" if x.get("steps_per_s_bag") else "-"
+        sps = f"{x['steps_per_s_bridge']:,.0f}" if x.get("steps_per_s_bridge") else "-"
+        L.append(f"{name:<14} {sps:>9} {bag_sps:>9}   {fmt_lat(x['policy_latency_ms']):<34} "
+                 f"{fmt_lat(x.get('bag_latency_ms')):<34}")
+    for name in ("ros_record", "realtime_10x"):
+        x = r.get(name)
+        if x and "messages" in x:
+            L.append("")
+            L.append(f"{name}: messages sent (nodes' counts) vs recorded")
+            for t, m in x["messages"].items():
+                L.append(f"  {t:<20} sent {m['sent']!s:>7}  recorded {m['recorded']:>7}  lost {m['lost']!s:>4}")
+            L.append(f"  bridge: {x['bridge']}")
+        if x and x.get("jitter"):
+            j = x["jitter"]
+            L.append(f"  period {j['nominal_period_ms']:.1f} ms: {100 * j['within_1ms']:.2f}% within 1 ms (bag); "
+                     f"|error| ms p50/p95/p99/max {fmt_lat(j['abs_error_ms'])}; bridge's own period error: "
+                     f"{x.get('bridge_period_error_ms')}")
+    L.append("")
+    L.append("targets:")
+    for k, (ok, got) in r["targets"].items():
+        L.append(f"  {'MET ' if ok else 'MISS'} {k}: {got}")
+    return "\n".join(L)
+
+
+def check_targets(r: dict) -> dict:
+    t = {}
+    rec = r["ros_record"]
+    sps = rec.get("steps_per_s_bridge") or 0
+    t[f"ROS lockstep with recording >= {TARGETS['ros_lockstep_steps_per_s']:,.0f} steps/s"] = (
+        sps >= TARGETS["ros_lockstep_steps_per_s"], f"{sps:,.0f}")
+    p99 = (rec.get("policy_latency_ms") or {}).get("p99")
+    t[f"policy node p99 <= {TARGETS['policy_p99_ms']} ms"] = (p99 is not None and p99 <= TARGETS["policy_p99_ms"],
+                                                              f"{p99:.3f} ms" if p99 is not None else "-")
+    lost = sum((m["lost"] or 0) for x in (rec, r.get("realtime_10x") or {}) for m in x.get("messages", {}).values())
+    t["zero recorded messages lost"] = (lost == 0, f"{lost} lost")
+    rt = (r.get("realtime_10x") or {}).get("jitter")
+    w = rt["within_1ms"] if rt else None
+    t[f"realtime 10x: >= {100 * TARGETS['realtime_within_1ms']:.0f}% of periods within 1 ms"] = (
+        w is not None and w >= TARGETS["realtime_within_1ms"], f"{100 * w:.2f}%" if w is not None else "-")
+    return t
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=3, help="1000-step episodes per lockstep ROS run (default 3)")
+    ap.add_argument("--realtime-steps", type=int, default=1000, help="steps of the realtime run (default 1000)")
+    ap.add_argument("--no-bare", action="store_true", help="skip the lockstep run without the recorder")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+
+    from qmlp_ros.testing import leased_domain
+
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    r: dict = {"uptime": subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip(),
+               "cpus": os.cpu_count()}
+    with tempfile.TemporaryDirectory(prefix="qmlp-loop-speed-") as tmp_s, leased_domain() as domain:
+        tmp = Path(tmp_s)
+        policy, r["policy"] = pick_policy(tmp)
+        r["ros_domain"] = domain
+        r["in_process"] = in_process(policy, 1000 * args.episodes)
+        r["ros_record"] = ros_run(policy, tmp, "ros_record", args.episodes, record=True)
+        if not args.no_bare:
+            r["ros_bare"] = ros_run(policy, tmp, "ros_bare", args.episodes, record=False)
+        r["realtime_10x"] = ros_run(policy, tmp, "realtime_10x", 1, record=True, mode="realtime", rate_factor=0.1,
+                                    max_steps=args.realtime_steps)
+    r["targets"] = check_targets(r)
+    if args.json:
+        print(json.dumps(r, indent=2))
+    else:
+        print(render(r))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
