@@ -19,6 +19,14 @@ Parameters
 | env | string, read-only | "" | env id to check dims against (default: the first policy's dims) |
 | log_throttle_s | double | 1.0 | at most one log line per this many seconds per kind of bad input |
 
+Threads: the control path (observation in, action out) runs on the main thread, which waits
+on the observation subscription alone (sim_bridge.pump.Pump: one wait set, the message taken
+and handed to `on_observation`). Everything else (parameter services, so swap validation;
+the status timer) runs in a SingleThreadedExecutor on a second thread, which never sees the
+observation subscription (its callback group `ControlPath` is never executable by an
+executor). This keeps validation off the control path, as a MultiThreadedExecutor with two
+callback groups did, without an executor's per-callback overhead on every observation.
+
 Swapping: setting `policy` (from `qmlp swap`, or `ros2 param set` on a full ROS install)
 validates the file in the parameter service's thread, off the control path: resolve
 links, policy_dir, format, checksum, architecture, dims against the running ones. A
@@ -33,6 +41,7 @@ counted (policy_status) and logged at most once per log_throttle_s.
 from __future__ import annotations
 
 import array
+import contextlib
 import json
 import threading
 import time
@@ -40,18 +49,34 @@ import time
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.callback_groups import CallbackGroup
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from sim_bridge import topics
+from sim_bridge.pump import Pump
 from sim_bridge.ros_env import ensure_local_discovery
 
 from .policy_swap import Candidate, SwapRejected, validate
 
 LATENCY_WINDOW = 4096
+CONTROL_WAIT_S = 0.1
+"""the control thread's longest wait for an observation (then it checks for shutdown)"""
+
+
+class ControlPath(CallbackGroup):
+    """Entities no executor runs: the control thread takes their messages itself (a `Pump`)."""
+
+    def can_execute(self, entity) -> bool:
+        return False
+
+    def beginning_execution(self, entity) -> bool:
+        return False
+
+    def ending_execution(self, entity) -> None:
+        pass
 
 
 class PolicyNode(Node):
@@ -86,14 +111,15 @@ class PolicyNode(Node):
                        "rejected_swaps": 0}
         self._lat = np.zeros(LATENCY_WINDOW)
         # --- entities -------------------------------------------------------------------
-        # The observation callback has a group of its own, so that the parameter services
-        # (default group) run on the executor's other thread: validation never blocks control.
-        control = MutuallyExclusiveCallbackGroup()
+        # The observation subscription belongs to the control thread alone (ControlPath: the
+        # executor never waits on it); parameter services and the timer (default group) run in
+        # the executor's thread, so validating a swap never blocks control.
+        control = ControlPath()
         self.action_pub = self.create_publisher(JointState, topics.ACTION, topics.qos("loop"))
         self.active_pub = self.create_publisher(String, topics.ACTIVE_POLICY, topics.qos("latched"))
         self.status_pub = self.create_publisher(String, topics.POLICY_STATUS, topics.qos("latched"))
-        self.create_subscription(JointState, topics.OBSERVATION, self.on_observation, topics.qos("loop"),
-                                 callback_group=control)
+        self.obs_sub = self.create_subscription(JointState, topics.OBSERVATION, self.on_observation,
+                                                topics.qos("loop"), callback_group=control)
         self.create_timer(1.0, self.publish_status)
         self.add_on_set_parameters_callback(self.on_set_parameters)
         self._action = JointState()
@@ -131,6 +157,17 @@ class PolicyNode(Node):
         n = self.counts["actions"]
         self._lat[n % LATENCY_WINDOW] = time.perf_counter() - t0
         self.counts["actions"] = n + 1
+
+    def run_control(self) -> None:
+        """The control thread: answer observations until the context shuts down (SIGINT/SIGTERM)."""
+        pump = Pump(self, [self.obs_sub])
+        while self.context.ok():
+            try:
+                pump.pump(CONTROL_WAIT_S)
+            except Exception:  # the context went down under the wait: shutdown, not a fault
+                if self.context.ok():
+                    raise
+                break
 
     # --- parameters (executor's other thread) -------------------------------------------
     def on_set_parameters(self, params) -> SetParametersResult:
@@ -175,6 +212,11 @@ class PolicyNode(Node):
         self.status_pub.publish(String(data=json.dumps(self.status())))
 
 
+def _spin_quietly(executor) -> None:
+    with contextlib.suppress(ExternalShutdownException, KeyboardInterrupt):
+        executor.spin()
+
+
 def main(args: list[str] | None = None) -> int:
     """Run the node until SIGINT/SIGTERM; 2 if the initial policy is rejected.
 
@@ -189,9 +231,16 @@ def main(args: list[str] | None = None) -> int:
         except SwapRejected as e:
             print(f"qmlp policy-node: error: {e}", flush=True)
             return 2
-        executor = MultiThreadedExecutor(num_threads=2)
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin()
+        services = threading.Thread(target=_spin_quietly, args=(executor,), name="policy-node-services",
+                                    daemon=True)
+        services.start()
+        try:
+            node.run_control()
+        finally:
+            executor.shutdown(timeout_sec=1.0)
+            services.join(timeout=2.0)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
