@@ -5,7 +5,15 @@ have matched its publishers, so no message is lost before the recorder is listen
 The launcher follows the run through its own small node (episode events, policy status),
 waits for the bridge to finish its episodes, then stops the policy node and the recorder
 with SIGINT (recorder last, so the bag holds everything) and prints the summary.
-Ctrl-C does the same early. Children run in sessions of their own, so a terminal Ctrl-C
+Ctrl-C does the same early.
+
+A part that dies (policy node, recorder) is a failure: by default the launcher stops the
+rest at once (the recorder still finishes its bag) and the run is not ok. With
+`keep_going` the death is reported as a fault and the bridge finishes its episodes (a dead
+policy node's place is taken by the bridge's watchdog, whose safe-action steps the bag
+marks with FLAG_WATCHDOG); the run is ok if the bridge completes them. A dead bridge always
+ends the run as failed; the policy node and the recorder are then stopped by SIGINT, so the
+bag is finished. Children run in sessions of their own, so a terminal Ctrl-C
 reaches only the launcher, which stops them in order, by PID.
 """
 
@@ -46,6 +54,10 @@ class SimConfig:
     """seconds before the run is declared failed"""
     log_dir: str | None = None
     """where the parts' logs go (default: the bag dir, or a temp dir)"""
+    policy_dir: str | None = None
+    """the policy node's policy_dir: swaps may load only files inside it (None: any)"""
+    keep_going: bool = False
+    """a policy node or recorder that dies is a fault, reported, and the bridge finishes its episodes"""
 
 
 @dataclass
@@ -58,11 +70,13 @@ class SimResult:
     bag: str | None
     failures: list[str]
     logs: dict[str, str]
+    faults: list[str] = field(default_factory=list)
+    """parts that died while the run kept going (SimConfig.keep_going); empty otherwise"""
 
     def to_dict(self) -> dict:
         return {"ok": self.ok, "episodes": self.episodes, "steps_per_s": self.steps_per_s,
                 "policy_status": self.policy_status, "bridge_status": self.bridge_status, "bag": self.bag,
-                "failures": self.failures, "logs": self.logs}
+                "failures": self.failures, "faults": self.faults, "logs": self.logs}
 
 
 def default_bag_dir(env: str, policy: str, root: str = "bags") -> str:
@@ -90,6 +104,8 @@ def part_commands(cfg: SimConfig, meta: dict) -> dict[str, list[str]]:
             rec += ["--meta", f"{k}={v}"]
         out["recorder"] = rec
     out["policy_node"] = py + ["policy-node", "--policy", cfg.policy, "--env", cfg.env]
+    if cfg.policy_dir:
+        out["policy_node"] += ["--policy-dir", cfg.policy_dir]
     params = {"mode": cfg.mode, "seed": cfg.seed, "episodes": cfg.episodes, "rate_factor": float(cfg.rate_factor),
               "watchdog_timeout": float(cfg.watchdog_timeout), "wait_for_recorder": bool(cfg.bag),
               # the launcher's monitor (and the recorder) must hear the episode events of even a short run
@@ -153,6 +169,16 @@ class Monitor:
         rclpy.try_shutdown(context=self.ctx)
 
 
+def exit_text(code: int | None) -> str:
+    """'status 1', or 'status -9 (SIGKILL)' for a death by signal."""
+    if code is not None and code < 0:
+        try:
+            return f"status {code} ({signal.Signals(-code).name})"
+        except ValueError:
+            pass
+    return f"status {code}"
+
+
 def _stop(p: subprocess.Popen, timeout: float) -> int:
     if p.poll() is None:
         os.kill(p.pid, signal.SIGINT)
@@ -189,7 +215,12 @@ class SimRun:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, str] = {}
+        self.argv = part_commands(cfg, self.meta)
         self.failures: list[str] = []
+        self.faults: list[str] = []
+        """deaths of parts seen while keep_going let the run go on"""
+        self._reported: set[str] = set()
+        """parts whose early exit is already in failures or faults"""
         self.killed: set[str] = set()
         """parts stopped on purpose (`kill`): their exit is no failure"""
         self._codes: dict[str, int | None] | None = None
@@ -204,17 +235,19 @@ class SimRun:
                 on_episode(e)
 
         self.monitor.on_episode_end = episode_end
-        env = child_env(PYTHONUNBUFFERED="1")
         try:
-            for name, argv in part_commands(cfg, self.meta).items():
+            for name in self.argv:
                 self.logs[name] = str(self.log_dir / f"{name}.log")
-                with open(self.logs[name], "wb") as log:
-                    self.procs[name] = subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                                        start_new_session=True)
+                self._spawn(name, "wb")
         except BaseException:
             self.stop()
             raise
         self._deadline = time.monotonic() + cfg.timeout
+
+    def _spawn(self, name: str, mode: str) -> None:
+        with open(self.logs[name], mode) as log:
+            self.procs[name] = subprocess.Popen(self.argv[name], env=child_env(PYTHONUNBUFFERED="1"), stdout=log,
+                                                stderr=subprocess.STDOUT, start_new_session=True)
 
     def __enter__(self) -> SimRun:
         return self
@@ -251,15 +284,35 @@ class SimRun:
         if self.procs[name].poll() is None:
             os.kill(self.procs[name].pid, sig)
 
+    def restart(self, name: str) -> int:
+        """Start a part again with its original arguments (its log is appended to); returns the new PID.
+
+        The part must have exited (killed, or died); from now on its exit counts as usual.
+        """
+        if name not in self.procs:
+            raise KeyError(f"no part {name!r}; parts: {', '.join(self.procs)}")
+        if self.procs[name].poll() is None:
+            raise RuntimeError(f"{name} (PID {self.procs[name].pid}) is still running; kill it first")
+        self._spawn(name, "ab")
+        self.killed.discard(name)
+        self._reported.discard(name)
+        return self.procs[name].pid
+
     def wait(self) -> SimResult:
         """Wait for the bridge to finish its episodes (or Ctrl-C / timeout), stop the rest, summarise."""
         try:
             bridge = self.procs["bridge"]
             while bridge.poll() is None:
                 for name, p in self.procs.items():
-                    if name not in ("bridge", *self.killed) and p.poll() is not None:
-                        self.failures.append(f"{name} exited early with status {p.returncode} "
-                                             f"(log: {self.logs[name]})")
+                    if name in ("bridge", *self.killed, *self._reported) or p.poll() is None:
+                        continue
+                    what = f"{name} exited early with {exit_text(p.returncode)} (log: {self.logs[name]})"
+                    self._reported.add(name)
+                    if self.cfg.keep_going:
+                        self.faults.append(what + ("; the bridge's watchdog applies the safe action"
+                                                   if name == "policy_node" else "; the run goes on"))
+                    else:
+                        self.failures.append(what)
                 if self.failures:
                     break
                 if time.monotonic() > self._deadline:
@@ -289,12 +342,16 @@ class SimRun:
     def result(self) -> SimResult:
         """The run's summary (after `stop`/`wait`)."""
         codes, failures, cfg = self._codes or {}, list(self.failures), self.cfg
+        faults = list(self.faults)
         if not self._interrupted:
             if codes.get("bridge") not in (0, None):
-                failures.append(f"bridge exited with status {codes['bridge']} (log: {self.logs['bridge']})")
+                failures.append(f"bridge exited with {exit_text(codes['bridge'])} (log: {self.logs['bridge']})")
             for name in ("policy_node", "recorder"):
                 if name in codes and name not in self.killed and codes[name] not in (0, -signal.SIGINT):
-                    failures.append(f"{name} exited with status {codes[name]} (log: {self.logs[name]})")
+                    if name in self._reported:
+                        continue  # its early exit is already a failure or a fault
+                    what = f"{name} exited with {exit_text(codes[name])} (log: {self.logs[name]})"
+                    (faults if cfg.keep_going else failures).append(what)
         st = self.monitor.bridge_status
         # the bridge's own clock: env steps over wall seconds since its first episode began
         sps = st["steps"] / st["elapsed_s"] if st.get("elapsed_s") and st.get("steps") else None
@@ -302,7 +359,7 @@ class SimRun:
         if not failures and len(episodes) < cfg.episodes:
             failures.append(f"{len(episodes)} of {cfg.episodes} episodes reported")
         return SimResult(not failures, episodes, sps, self.monitor.policy_status, self.monitor.bridge_status,
-                         cfg.bag, failures, dict(self.logs))
+                         cfg.bag, failures, dict(self.logs), faults)
 
 
 def run_sim(cfg: SimConfig, *, on_episode=None, meta: dict | None = None) -> SimResult:

@@ -22,13 +22,15 @@ Register the plugin once (in a conftest.py: `pytest_plugins = ["qmlp_ros.testing
                                  max_episode_steps=100, watchdog_timeout=0.02)
         loop.wait_for_episodes(1)          # the first episode ran on the policy
         loop.kill("policy_node")           # SIGKILL by PID (loop.pids has every part's)
+        # loop.restart("policy_node")      # would start it again: control resumes
         run = loop.finish()                # the bridge finishes its episodes on the safe action
         assert run.analysis.steps["watchdog"] > 0
 
 `closed_loop(policy, env, ...)` runs the loop to the end and returns a `LoopRun`;
 `closed_loop.start(...)` returns a `RunningLoop` at once. Arguments: `env`, `episodes`,
 `mode` ("lockstep" or "realtime"), `seed`, `max_episode_steps`, `rate_factor`,
-`watchdog_timeout`, `timeout`, and perturbations as keywords or as a dict
+`watchdog_timeout`, `timeout`, `policy_dir` (the policy node's), `keep_going` (a dead part is
+a fault, not the end: SimConfig.keep_going), and perturbations as keywords or as a dict
 (`perturbations={...}`) with the bridge's parameter names (qmlp_ros.launcher.PERTURBATION_PARAMS:
 action_noise, obs_noise, obs_latency_steps, action_latency_steps, drop_prob, ...). A run that
 fails (a part crashed, fewer episodes than asked, timeout) fails the test with the parts' log
@@ -135,6 +137,15 @@ class RunningLoop:
 
         self.sim.kill(part, signal.SIGKILL if sig is None else sig)
 
+    def restart(self, part: str, timeout: float = 10.0) -> int:
+        """Start a killed part again (same arguments; waits up to `timeout` s for the old process to go); new PID."""
+        import time
+
+        deadline = time.monotonic() + timeout
+        while self.sim.procs[part].poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        return self.sim.restart(part)
+
     def finish(self) -> LoopRun:
         """Wait for the bridge to finish, stop the rest; the run (fails the test if it failed and check)."""
         if self.run is None:
@@ -158,7 +169,7 @@ class ClosedLoop:
     def start(self, policy: str | Path, env: str | None = None, *, episodes: int = 1, mode: str = "lockstep",
               seed: int = 0, max_episode_steps: int = 0, rate_factor: float = 1.0, watchdog_timeout: float = 1.0,
               perturbations: dict | None = None, timeout: float = 300.0, check: bool = True,
-              **perturbation_kw) -> RunningLoop:
+              policy_dir: str | Path | None = None, keep_going: bool = False, **perturbation_kw) -> RunningLoop:
         """Start recorder, policy node and bridge; return at once (see the module docstring)."""
         pert = dict(perturbations or {}) | perturbation_kw
         unknown = sorted(set(pert) - set(PERTURBATION_PARAMS))
@@ -173,7 +184,8 @@ class ClosedLoop:
         cfg = SimConfig(env=env, policy=str(Path(policy).resolve()), episodes=episodes, mode=mode, seed=seed,
                         bag=str(bag), rate_factor=rate_factor, watchdog_timeout=watchdog_timeout,
                         perturbations=pert, max_episode_steps=max_episode_steps, timeout=timeout,
-                        log_dir=str(self.tmp_path / f"loop{n}-logs"))
+                        log_dir=str(self.tmp_path / f"loop{n}-logs"),
+                        policy_dir=str(policy_dir) if policy_dir else None, keep_going=keep_going)
         loop = RunningLoop(SimRun(cfg, meta={"purpose": "scenario test"}), bag, check)
         self.running.append(loop)
         return loop

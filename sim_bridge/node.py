@@ -22,7 +22,8 @@ Every message of one step carries the same stamp: the sim time after the step, w
 also the stamp (= id) of the next observation. A reset ticks the clock too, so the first
 observation of an episode has a stamp of its own. The terminal observation of an episode
 is published (for complete recordings) but no action is waited for; answers to it are
-ignored without being counted.
+ignored without being counted (but for bad content: wrong length, NaN or Inf count as
+rejected).
 
 `/qmlp/step` values: reward, terminated (0/1), truncated (0/1), episode (index since the
 node started), step (index within the episode, from 1), action_stamp (seconds; the stamp
@@ -322,7 +323,11 @@ class BridgeNode(Node):
         st = msg.header.stamp
         ns = st.sec * 1_000_000_000 + st.nanosec
         if ns == self.terminal_ns:
-            return  # an answer to a terminal observation: expected, nothing to do
+            # an answer to a terminal observation: expected and never applied; bad content is
+            # still counted `rejected`, so that every bad message shows in bridge_status
+            if len(msg.effort) != self.limits.act_dim or not np.isfinite(msg.effort).all():
+                self.core.counters.rejected += 1
+            return
         lockstep = self.cfg.mode == "lockstep"
         if lockstep:
             fresh = ns == self.obs_ns and self.answer is None

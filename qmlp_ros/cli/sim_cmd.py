@@ -1,4 +1,11 @@
-"""`qmlp sim`: run a trained actor in the closed MuJoCo loop on ROS 2 and record it (the main job)."""
+"""`qmlp sim`: run a trained actor in the closed MuJoCo loop on ROS 2 and record it (the main job).
+
+Exit status: 0 when the bridge completed its episodes and no part failed; 1 when a part
+failed (each failure is printed as `FAILED: ...`). A policy node or recorder that dies
+ends the run at once, unless --keep-going: then it is reported (`FAULT: ...`, and under
+"faults" with --json), the bridge finishes its episodes on its watchdog's safe action, and
+the exit status is 0 if it completes them.
+"""
 
 from __future__ import annotations
 
@@ -38,6 +45,10 @@ def register(sub) -> None:
     p.add_argument("--no-record", action="store_true", help="run without the recorder")
     p.add_argument("--timeout", type=float, default=900.0, help="seconds before the run counts as failed")
     p.add_argument("--json", action="store_true", help="print the result as JSON (per-episode returns and lengths)")
+    p.add_argument("--keep-going", action="store_true",
+                   help="if the policy node or the recorder dies, report the fault and let the bridge finish its "
+                        "episodes (the watchdog's safe action stands in for a dead policy node; the bag marks those "
+                        "steps with FLAG_WATCHDOG) instead of stopping the run and exiting 1")
     p.set_defaults(func=run)
 
 
@@ -89,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = SimConfig(env=args.env, policy=os.path.abspath(policy), episodes=args.episodes, mode=args.mode,
                     seed=args.seed, bag=bag, rate_factor=args.rate_factor, watchdog_timeout=args.watchdog_timeout,
                     perturbations=perturbations_of(args), timeout=args.timeout,
-                    max_episode_steps=args.max_episode_steps)
+                    max_episode_steps=args.max_episode_steps, keep_going=args.keep_going)
     if not args.json:
         print(f"qmlp sim: {args.env}, {pol.card.spec.kind} {pol.card.spec.algo} policy {policy} "
               f"(sha256 {pol.sha256[:12]}), {args.episodes} episodes, {args.mode}, seed {args.seed}", flush=True)
@@ -124,5 +135,7 @@ def _summary(res) -> None:
             print("bridge: " + ", ".join(f"{k} {res.bridge_status[k]}" for k in keys))
     if res.bag:
         print(f"bag: {res.bag}  (qmlp bag info {res.bag})")
+    for f in res.faults:
+        print(f"FAULT: {f}", file=sys.stderr)
     for f in res.failures:
         print(f"FAILED: {f}", file=sys.stderr)
