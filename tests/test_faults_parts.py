@@ -1,0 +1,107 @@
+"""Faults: the recorder or the bridge dies (SIGKILL) while the loop runs.
+
+- Recorder killed: the loop goes on without it; `qmlp bag recover` gives back everything but
+  the last second (the recorder flushes its chunk every 0.5 s), from the run's first step on.
+- Bridge killed: the policy node and the recorder stay up; stopped with SIGINT afterwards,
+  the recorder finishes the bag (no recovery needed) and it holds every action the policy
+  node sent; the launcher reports the bridge's death as a failure.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from policies.arch import ActorSpec
+from policies.networks import make_actor
+from policies.policy_file import PolicyCard, save_policy
+from qmlp_ros.bag.analysis import read_records
+from qmlp_ros.bag.reader import BagError, message_counts, read_summary
+from sim_bridge import topics as T
+from sim_bridge.envs import env_info
+from tests.ros_helpers import qmlp_cmd, wait_for
+
+pytestmark = [pytest.mark.ros]
+ENV = "HalfCheetah-v5"
+
+
+def small_policy(path: Path, seed: int = 0) -> Path:
+    info = env_info(ENV)
+    spec = ActorSpec.build("qmlp", info.obs_dim, info.act_dim, 32, kappa=1.0)
+    actor = make_actor(spec, info.action_low, info.action_high, seed=seed)
+    save_policy(path, PolicyCard(ENV, spec, info.action_low, info.action_high, seed=seed), actor.state_dict())
+    return path
+
+
+def bridge_steps(loop) -> int:
+    return (loop.sim.monitor.bridge_status or {}).get("steps", 0)
+
+
+def printed_counts(log: str) -> dict:
+    """The policy node's own counts, printed at its exit."""
+    m = re.search(r"policy_node counts: (\{.*\})", Path(log).read_text())
+    assert m, f"no counts line in {log}"
+    return json.loads(m.group(1))
+
+
+@pytest.mark.timeout(90)
+def test_recorder_killed_all_but_the_last_second_recoverable(closed_loop, tmp_path):
+    loop = closed_loop.start(small_policy(tmp_path / "p.safetensors"), ENV, episodes=0, max_episode_steps=300,
+                             check=False)
+    wait_for(lambda: bridge_steps(loop) >= 500, 60, what="500 steps recorded")
+    time.sleep(0.7)  # past a flush, so the kill lands at a random point of the flush period
+    killed_ns = time.time_ns()
+    loop.kill("recorder")
+    at_kill = bridge_steps(loop)
+    wait_for(lambda: bridge_steps(loop) > at_kill + 200, 30, what="the loop going on without the recorder")
+    loop.stop()
+    run = loop.finish()
+    assert not run.result.failures, run.result.failures  # an expected kill is no failure
+    with pytest.raises(BagError, match="recover"):
+        read_summary(run.bag)  # no summary: the reader says what to do
+
+    r = subprocess.run(qmlp_cmd("bag", "recover", str(run.bag), "--json"), capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    rec = json.loads(r.stdout)
+    assert rec["messages"] > 0 and not rec["complete_before"]
+    steps = sorted(read_records(run.bag).steps, key=lambda s: s.stamp_ns)
+    # from the very first step, with no hole: episode e's steps 1..n, episodes in order
+    assert (steps[0].episode, steps[0].step) == (0, 1)
+    for a, b in zip(steps, steps[1:], strict=False):
+        assert (b.episode, b.step) in ((a.episode, a.step + 1), (a.episode + 1, 1)), (a, b)
+    lost_s = (killed_ns - steps[-1].log_ns) / 1e9
+    assert lost_s <= 1.0, f"the last recovered step was received {lost_s:.2f} s before the kill"
+    assert len(steps) <= run.result.bridge_status["steps"]
+    counts = message_counts(run.bag)
+    assert counts[T.CLOCK] == counts[T.JOINT_STATES] and abs(counts[T.OBSERVATION] - counts[T.CLOCK]) <= 1
+
+
+@pytest.mark.timeout(90)
+def test_bridge_killed_policy_node_and_recorder_stay_up_and_the_bag_is_finished(closed_loop, tmp_path):
+    loop = closed_loop.start(small_policy(tmp_path / "p.safetensors"), ENV, episodes=0, max_episode_steps=300,
+                             check=False)
+    wait_for(lambda: bridge_steps(loop) >= 300, 60, what="300 steps")
+    loop.kill("bridge")
+    time.sleep(2.0)
+    procs = loop.sim.procs
+    assert procs["policy_node"].poll() is None and procs["recorder"].poll() is None, "both stay up"
+    loop.stop()  # SIGINT to the policy node, then the recorder
+    run = loop.finish()
+    codes = loop.sim._codes
+    assert codes["bridge"] == -9 and codes["policy_node"] == 0 and codes["recorder"] == 0, codes
+    assert any("bridge exited with status -9 (SIGKILL)" in f for f in run.result.failures), run.result.failures
+    assert not run.ok
+
+    summary = read_summary(run.bag)  # finished by the recorder: readable without recovery
+    assert (run.bag / "metadata.yaml").is_file()
+    counts = summary.counts()
+    policy = printed_counts(run.result.logs["policy_node"])
+    # the policy node answered every observation it got, the recorder kept every one of both
+    assert counts[T.ACTION] == policy["actions"] == policy["observations"] == counts[T.OBSERVATION]
+    assert counts[T.STEP] >= 300
