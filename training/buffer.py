@@ -8,6 +8,15 @@ one row, so a sampled batch is one index_select.
 For checkpoints, the buffer is an append-only log of transitions numbered 0, 1, 2, ... ;
 slot = number mod capacity. `save_new` writes only the transitions added since the last
 save, as segment files, so a checkpoint costs O(new data), not O(buffer).
+
+A run killed between writing a checkpoint's segments and its state file leaves orphan
+segments (covering transitions past the last committed state). The resumed run's history
+from there on may differ (its next checkpoint may land at another step), so orphans are
+never trusted. A checkpoint's segments all end at or before its `total` (they are written
+just before its state), so: `load` ignores segments that reach past `total`, reads the rest
+oldest first (a segment of the resumed run overrides an orphan of the killed one where they
+overlap) and counts the union of the ranges covered; `save_new` deletes every segment that
+reaches past what this buffer has saved (or loaded) before it writes its own.
 """
 
 from __future__ import annotations
@@ -83,6 +92,11 @@ class ReplayBuffer:
     def save_new(self, folder: Path, k: int = 0) -> None:
         """Write seed k's transitions [saved, total) as segments in `folder`; drop segments older than the capacity."""
         folder.mkdir(parents=True, exist_ok=True)
+        # Orphans of a killed run: segments (or temp files) past what this buffer saved or loaded.
+        # Committed segments all end at or before `saved`; anything beyond is another history.
+        for seg in [*folder.glob("seg-*.npz"), *folder.glob(".seg-*.tmp.npz")]:
+            if _segment_range(seg)[1] > self.saved[k]:
+                seg.unlink()
         start = max(self.saved[k], self.total - self.capacity)
         while start < self.total:
             end = min(self.total, (start // self.capacity + 1) * self.capacity)  # no wrap inside a segment
@@ -96,8 +110,7 @@ class ReplayBuffer:
             start = end
         self.saved[k] = self.total
         for seg in folder.glob("seg-*.npz"):
-            _, _, e = seg.stem.split("-")
-            if int(e) <= self.total - self.capacity:
+            if _segment_range(seg)[1] <= self.total - self.capacity:
                 seg.unlink()
 
     def load(self, folders: Path | list[Path], total: int) -> None:
@@ -112,18 +125,28 @@ class ReplayBuffer:
 
     def _load_seed(self, kk: int, folder: Path, total: int) -> None:
         lo = max(0, total - self.capacity)
-        covered = 0
-        for seg in sorted(folder.glob("seg-*.npz")):
-            _, s, e = seg.stem.split("-")
-            s, e = int(s), int(e)
-            first, last = max(lo, s), min(total, e)
-            if first >= last:
+        covered = np.zeros(total - lo, bool)
+        # Orphans of a killed run (module docstring): skip those reaching past `total`; where older
+        # ones overlap, the newest file (the resumed run's) is read last and wins.
+        segs = sorted(folder.glob("seg-*.npz"), key=lambda p: (p.stat().st_mtime_ns, _segment_range(p)))
+        for seg in segs:
+            s, e = _segment_range(seg)
+            first, last = max(lo, s), e
+            if e > total or first >= last:
                 continue
             with np.load(seg) as z:
                 for k in self.FIELDS:
                     a = first % self.capacity  # a segment never wraps, so neither does its slice
                     self.np[k][kk, a : a + last - first] = z[k][first - s : last - s]
-            covered += last - first
+            covered[first - lo : last - lo] = True
+        covered = int(covered.sum())
         if covered != total - lo:
             raise FileNotFoundError(f"{folder}: replay segments cover {covered} of the {total - lo} transitions "
                                     "the checkpoint needs; the run directory is incomplete")
+
+
+def _segment_range(path: Path) -> tuple[int, int]:
+    """[start, end) transition numbers of a segment file `seg-<start>-<end>.npz` (or its temp name)."""
+    name = path.name.lstrip(".")
+    _, s, e = name.split(".")[0].split("-")
+    return int(s), int(e)
