@@ -185,8 +185,11 @@ def test_foreign_garbage_on_observation_and_action_is_counted_and_never_applied(
     # --- the loop's own messages kept flowing during the bursts ---------------------------------
     logs = np.array([x.log_time for x in iter_messages(run.bag, topics=[T.STEP], decode=False)])
     span = t_end - t_start
-    during = int(((logs >= t_start) & (logs <= t_end)).sum())
-    before = int(((logs >= t_start - span) & (logs < t_start)).sum())
-    assert during >= 0.2 * before and during >= 50, f"{during} steps during the bursts, {before} in as long before"
-    print(f"steps: {before} in the {span / 1e9:.2f} s before the bursts, {during} during; bridge {bridge}; "
-          f"policy {policy}")
+    inside = np.sort(logs[(logs >= t_start) & (logs <= t_end)])
+    during, before = inside.size, int(((logs >= t_start - span) & (logs < t_start)).sum())
+    longest = float(np.diff(np.concatenate([[t_start], inside, [t_end]])).max()) / 1e9
+    # the stranger's bursts share two loaded cores with the loop: slower, but never stalled
+    assert during >= 0.1 * before and longest < 0.75, (f"{during} steps during the bursts, {before} in as long "
+                                                      f"before; longest wait {longest:.3f} s")
+    print(f"steps: {before} in the {span / 1e9:.2f} s before the bursts, {during} during (longest wait "
+          f"{longest * 1e3:.0f} ms); bridge {bridge}; policy {policy}")
