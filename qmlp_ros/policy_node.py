@@ -43,6 +43,7 @@ from __future__ import annotations
 import array
 import contextlib
 import json
+import signal
 import threading
 import time
 
@@ -50,8 +51,10 @@ import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.callback_groups import CallbackGroup
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
@@ -158,10 +161,13 @@ class PolicyNode(Node):
         self._lat[n % LATENCY_WINDOW] = time.perf_counter() - t0
         self.counts["actions"] = n + 1
 
+    stop_requested = False
+    """set by SIGINT/SIGTERM (main's handlers): the control loop ends, the last status goes out"""
+
     def run_control(self) -> None:
-        """The control thread: answer observations until the context shuts down (SIGINT/SIGTERM)."""
+        """The control thread: answer observations until SIGINT/SIGTERM or the context shuts down."""
         pump = Pump(self, [self.obs_sub])
-        while self.context.ok():
+        while self.context.ok() and not self.stop_requested:
             try:
                 pump.pump(CONTROL_WAIT_S)
             except Exception:  # the context went down under the wait: shutdown, not a fault
@@ -223,7 +229,9 @@ def main(args: list[str] | None = None) -> int:
     (rclpy 7 / Jazzy has no `with rclpy.init()`; init and try_shutdown bracket the node.)
     """
     ensure_local_discovery()
-    rclpy.init(args=args)
+    # Our own SIGINT/SIGTERM handlers ask the control loop to stop, so that the last status
+    # can still be published; rclpy's would shut the context down under it.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
         try:
@@ -231,6 +239,12 @@ def main(args: list[str] | None = None) -> int:
         except SwapRejected as e:
             print(f"qmlp policy-node: error: {e}", flush=True)
             return 2
+
+        def stop(signum, frame):
+            node.stop_requested = True
+
+        signal.signal(signal.SIGINT, stop)
+        signal.signal(signal.SIGTERM, stop)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         services = threading.Thread(target=_spin_quietly, args=(executor,), name="policy-node-services",
@@ -241,6 +255,8 @@ def main(args: list[str] | None = None) -> int:
         finally:
             executor.shutdown(timeout_sec=1.0)
             services.join(timeout=2.0)
+            node.publish_status()
+            node.status_pub.wait_for_all_acked(Duration(seconds=1.0))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
