@@ -8,27 +8,13 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 import pytest  # noqa: E402
 
-from qmlp_ros.testing import closed_loop  # noqa: E402, F401 - the closed-loop scenario fixture
-from tests.ros_helpers import Proc, leased_domain  # noqa: E402
+# closed_loop: the scenario fixture; ros_domain: a leased ROS_DOMAIN_ID, also set in os.environ
+from qmlp_ros.testing import closed_loop, ros_domain  # noqa: E402, F401
+from tests.ros_helpers import Proc  # noqa: E402
 
 
 @pytest.fixture
-def ros_domain():
-    """A ROS_DOMAIN_ID of this test's own, also set in this process's environment."""
-    with leased_domain() as d:
-        old = os.environ.get("ROS_DOMAIN_ID")
-        os.environ["ROS_DOMAIN_ID"] = str(d)
-        try:
-            yield d
-        finally:
-            if old is None:
-                os.environ.pop("ROS_DOMAIN_ID", None)
-            else:
-                os.environ["ROS_DOMAIN_ID"] = old
-
-
-@pytest.fixture
-def procs(ros_domain, tmp_path):
+def procs(ros_domain, tmp_path):  # noqa: F811 - the fixture imported above
     """Start child processes with `procs.start(args, name)`; all are stopped by PID at teardown."""
     started: list[Proc] = []
 

@@ -6,8 +6,6 @@ same time (two developers, CI, parallel workers) never share a DDS domain.
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import os
 import signal
 import subprocess
@@ -15,32 +13,9 @@ import sys
 import time
 from pathlib import Path
 
+# The lease itself lives in qmlp_ros.testing (users' scenario tests need it too).
+from qmlp_ros.testing import leased_domain  # noqa: E402, F401
 from sim_bridge.ros_env import child_env
-
-LOCK_DIR = Path(os.environ.get("QMLP_DOMAIN_LOCKS", "/tmp/qmlp-ros-domain-locks"))
-DOMAIN_RANGE = range(20, 160)
-
-
-@contextlib.contextmanager
-def leased_domain():
-    """Yield a ROS_DOMAIN_ID no other live process of ours holds; released on exit."""
-    LOCK_DIR.mkdir(parents=True, exist_ok=True)
-    start = (os.getpid() * 7) % len(DOMAIN_RANGE)
-    for i in range(len(DOMAIN_RANGE)):
-        d = DOMAIN_RANGE[(start + i) % len(DOMAIN_RANGE)]
-        f = open(LOCK_DIR / f"{d}.lock", "w")  # noqa: SIM115 - held for the lease's lifetime
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            f.close()
-            continue
-        try:
-            yield d
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-            f.close()
-        return
-    raise RuntimeError("no free ROS_DOMAIN_ID in the test range")
 
 
 class Proc:
