@@ -177,10 +177,17 @@ def check_targets(r: dict) -> dict:
                                                               f"{p99:.3f} ms" if p99 is not None else "-")
     lost = sum((m["lost"] or 0) for x in (rec, r.get("realtime_10x") or {}) for m in x.get("messages", {}).values())
     t["zero recorded messages lost"] = (lost == 0, f"{lost} lost")
-    rt = (r.get("realtime_10x") or {}).get("jitter")
+    rt_run = r.get("realtime_10x") or {}
+    own = (rt_run.get("bridge_period_error_ms") or {}).get("within_1ms")
+    rt = rt_run.get("jitter")
     w = rt["within_1ms"] if rt else None
-    t[f"realtime 10x: >= {100 * TARGETS['realtime_within_1ms']:.0f}% of periods within 1 ms"] = (
-        w is not None and w >= TARGETS["realtime_within_1ms"], f"{100 * w:.2f}%" if w is not None else "-")
+    goal = TARGETS["realtime_within_1ms"]
+    # "of schedule": the bridge's tick times against its schedule; the bag's receive intervals
+    # add the recorder's own wake-up jitter and are shown beside it
+    t[f"realtime 10x: >= {100 * goal:.0f}% of ticks within 1 ms of schedule (bridge)"] = (
+        own is not None and own >= goal, f"{100 * own:.2f}%" if own is not None else "-")
+    t[f"realtime 10x: >= {100 * goal:.0f}% of recorded periods within 1 ms (bag)"] = (
+        w is not None and w >= goal, f"{100 * w:.2f}%" if w is not None else "-")
     return t
 
 

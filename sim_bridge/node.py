@@ -40,7 +40,8 @@ call cut it; such an episode does not count towards `episodes`).
 steps, episodes (complete), interrupted (cut by reset), rejected, clipped, watchdog, late,
 missing, dropped, stale, overruns, steps_per_s (since the last status), elapsed_s (wall
 seconds since the first episode began), and in realtime
-period_error_ms {n, p50, p90, p99, max} (tick time minus its scheduled time, last 2000 ticks).
+period_error_ms {n, p50, p90, p99, max, within_1ms} (tick time minus its scheduled time, last 2000
+ticks; within_1ms: the fraction of ticks at most 1 ms off).
 
 ## Stepping
 - start (both modes, unless wait_for_policy is false): wait until /qmlp/observation has a
@@ -143,6 +144,9 @@ from .ros_env import ensure_local_discovery
 ROS_ARG_ERRORS = (_rclpy.RCLError, _rclpy.RCLInvalidROSArgsError, _rclpy.UnknownROSArgsError)
 NODE_NAME = "sim_bridge"
 HOUSEKEEPING_S = 0.02
+SPIN_S = 0.0015
+"""realtime: the last 1.5 ms before a tick are busy-polled instead of slept (costs CPU, buys
+the schedule: sleeping wakes up to a few ms late on a busy 2-core machine)"""
 """wall seconds between services of the executor (services, parameters) inside the loop"""
 STATUS_PERIOD_S = 1.0
 PERIOD_WINDOW = 2000
@@ -478,12 +482,16 @@ class BridgeNode(Node):
             self._next_tick = now + period * (1 + self.jitter.offset())
         while True:
             now = time.monotonic()
-            if now >= self._next_tick:
+            remaining = self._next_tick - now
+            if remaining <= 0:
                 break
             if self._interrupted():
                 return False
-            self.pump.pump(min(self._next_tick - now, HOUSEKEEPING_S))
-            self._housekeeping()
+            if remaining > SPIN_S:
+                self.pump.pump(min(remaining - SPIN_S, HOUSEKEEPING_S))
+                self._housekeeping()
+            else:  # the last SPIN_S are polled: an OS timer wake-up can be a millisecond late
+                self.pump.pump(0)
             if self._schedule is None:  # mode or rate_factor changed meanwhile: start over
                 return False
         self._period_err[self._period_n % PERIOD_WINDOW] = now - self._next_tick
@@ -635,7 +643,8 @@ class BridgeNode(Node):
             e = self._period_err[: min(self._period_n, PERIOD_WINDOW)] * 1e3
             p50, p90, p99 = np.percentile(e, [50, 90, 99])
             d["period_error_ms"] = {"n": int(e.size), "p50": round(float(p50), 3), "p90": round(float(p90), 3),
-                                    "p99": round(float(p99), 3), "max": round(float(e.max()), 3)}
+                                    "p99": round(float(p99), 3), "max": round(float(e.max()), 3),
+                                    "within_1ms": round(float(np.mean(np.abs(e) <= 1.0)), 4)}
         return d
 
     def _publish_status(self, state: str | None = None) -> None:
