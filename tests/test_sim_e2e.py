@@ -16,6 +16,7 @@ from policies.networks import make_actor
 from policies.policy_file import PolicyCard, load_policy, save_policy
 from qmlp_ros.bag.analysis import analyze, read_records
 from qmlp_ros.bag.reader import iter_messages, message_counts, read_run_metadata, read_summary
+from qmlp_ros.swap_client import swap
 from sim_bridge import topics as T
 from sim_bridge.core import SimCore
 from sim_bridge.envs import env_info
@@ -83,26 +84,15 @@ def _observations_and_actions(bag):
 
 
 @pytest.mark.timeout(300)
-def test_swap_during_run_changes_actions_at_the_recorded_step(ros_domain, tmp_path):
+def test_swap_during_run_changes_actions_at_the_recorded_step(closed_loop, tmp_path):
     pa = random_policy(tmp_path / "a.safetensors", seed=1)
     pb = random_policy(tmp_path / "b.safetensors", seed=2)
-    bag = tmp_path / "bag"
-    p = subprocess.Popen(qmlp_cmd("sim", "--env", ENV, "--policy", str(pa), "--episodes", "1", "--max-episode-steps",
-                                  "8000", "--bag", str(bag), "--json"),
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
-                         env=os.environ | {"PYTHONUNBUFFERED": "1"}, start_new_session=True)
-    try:
-        time.sleep(3)  # let the loop run a while on policy a (8000 steps take > 8 s)
-        r = wait_for(lambda: subprocess.run(qmlp_cmd("swap", str(pb), "--timeout", "20"), capture_output=True,
-                                            text=True, timeout=60), 60, what="swap")
-        assert r.returncode == 0 and r.stdout.startswith("accepted"), r.stdout + r.stderr
-        out, _ = p.communicate(timeout=240)
-    finally:
-        if p.poll() is None:
-            os.kill(p.pid, signal.SIGINT)
-            p.wait(timeout=30)
-    assert p.returncode == 0, out
-    rec, obs = _observations_and_actions(bag)
+    loop = closed_loop.start(pa, env=ENV, episodes=3, max_episode_steps=2000)
+    loop.wait_for_episodes(1)  # a whole episode on policy a, however slow the machine
+    ok, reason = swap(str(pb), timeout=20)  # what `qmlp swap` calls, without a process start-up
+    assert ok, reason
+    run = loop.finish()
+    rec, obs = _observations_and_actions(run.bag)
     swaps = [m.value for m in rec.active_policy if m.value.get("swaps")]
     assert len(swaps) == 1, "the swap is in the bag"
     since = swaps[0]["since_stamp_ns"]
@@ -115,8 +105,8 @@ def test_swap_during_run_changes_actions_at_the_recorded_step(ros_domain, tmp_pa
         np.testing.assert_array_equal(np.array(s.action), want.astype(np.float64))
         before += s.action_stamp_ns < since
         after += s.action_stamp_ns >= since
-    assert before > 10 and after > 10 and before + after == 8000
-    assert analyze(bag).swaps[0]["effect"]["delay_steps"] == 0
+    assert before >= 2000 and after > 10 and before + after == 6000
+    assert analyze(run.bag).swaps[0]["effect"]["delay_steps"] == 0
 
 
 @pytest.mark.timeout(200)
