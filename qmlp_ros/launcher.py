@@ -81,7 +81,9 @@ class SimResult:
 
 def default_bag_dir(env: str, policy: str, root: str = "bags") -> str:
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return str(Path(root) / f"{stamp}-{env}-{Path(policy).stem}")
+    stem = Path(policy).stem
+    name = stem if stem.startswith(env) else f"{env}-{stem}"  # shipped policies are named <env>-...
+    return str(Path(root) / f"{stamp}-{name}")
 
 
 def _param(v) -> str:
