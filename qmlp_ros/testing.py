@@ -199,6 +199,21 @@ class ClosedLoop:
             loop.stop()
 
 
+
+def random_policy(path: str | Path, env: str = "HalfCheetah-v5", kind: str = "qmlp", seed: int = 0,
+                  hidden: int = 32) -> Path:
+    """A randomly initialised policy file for `env` (a stand-in actor for loop tests)."""
+    from policies.arch import ActorSpec
+    from policies.networks import make_actor
+    from policies.policy_file import PolicyCard, save_policy
+    from sim_bridge.envs import env_info
+
+    info = env_info(env)
+    spec = ActorSpec.build(kind, info.obs_dim, info.act_dim, hidden, kappa=1.0)
+    actor = make_actor(spec, info.action_low, info.action_high, seed=seed)
+    save_policy(path, PolicyCard(env, spec, info.action_low, info.action_high, seed=seed), actor.state_dict())
+    return Path(path)
+
 @contextlib.contextmanager
 def leased_domain():
     """A ROS_DOMAIN_ID no other live process holds (lock files), set in os.environ meanwhile."""

@@ -22,10 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from policies.arch import ActorSpec
-from policies.networks import make_actor
-from policies.policy_file import PolicyCard, save_policy
 from qmlp_ros.bag.reader import iter_messages, read_run_metadata, read_summary
+from qmlp_ros.testing import random_policy as small_policy
 from sim_bridge import topics as T
 from sim_bridge.envs import env_info
 from tests.ros_helpers import wait_for
@@ -42,11 +40,6 @@ BURSTS, PER_BURST, PAUSE_S = 4, 100, 0.25
 """bounded: 4 bursts of 100 observations + 100 actions, back to back, 0.25 s apart (+ 3 huge each)"""
 
 
-def small_policy(path: Path, seed: int = 0) -> Path:
-    spec = ActorSpec.build("qmlp", INFO.obs_dim, INFO.act_dim, 32, kappa=1.0)
-    actor = make_actor(spec, INFO.action_low, INFO.action_high, seed=seed)
-    save_policy(path, PolicyCard(ENV, spec, INFO.action_low, INFO.action_high, seed=seed), actor.state_dict())
-    return path
 
 
 def bad_values(i: int, n: int) -> tuple[list[float] | array.array, str]:

@@ -17,25 +17,16 @@ from pathlib import Path
 
 import pytest
 
-from policies.arch import ActorSpec
-from policies.networks import make_actor
-from policies.policy_file import PolicyCard, save_policy
 from qmlp_ros.bag.analysis import read_records
 from qmlp_ros.bag.reader import BagError, message_counts, read_summary
+from qmlp_ros.testing import random_policy as small_policy
 from sim_bridge import topics as T
-from sim_bridge.envs import env_info
 from tests.ros_helpers import qmlp_cmd, wait_for
 
 pytestmark = [pytest.mark.ros]
 ENV = "HalfCheetah-v5"
 
 
-def small_policy(path: Path, seed: int = 0) -> Path:
-    info = env_info(ENV)
-    spec = ActorSpec.build("qmlp", info.obs_dim, info.act_dim, 32, kappa=1.0)
-    actor = make_actor(spec, info.action_low, info.action_high, seed=seed)
-    save_policy(path, PolicyCard(ENV, spec, info.action_low, info.action_high, seed=seed), actor.state_dict())
-    return path
 
 
 def bridge_steps(loop) -> int:

@@ -17,12 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from policies.arch import ActorSpec
-from policies.networks import make_actor
-from policies.policy_file import PolicyCard, save_policy
 from qmlp_ros.bag.reader import iter_messages, read_run_metadata, read_summary
+from qmlp_ros.testing import random_policy as small_policy
 from sim_bridge import topics as T
-from sim_bridge.envs import env_info
 from tests.ros_helpers import qmlp_cmd, wait_for
 
 pytestmark = [pytest.mark.ros]
@@ -32,12 +29,6 @@ SLACK_S = 0.4
 """how late a loaded 2-core machine may deliver a message to the recorder"""
 
 
-def small_policy(path: Path, env: str = ENV, seed: int = 0) -> Path:
-    info = env_info(env)
-    spec = ActorSpec.build("qmlp", info.obs_dim, info.act_dim, 32, kappa=1.0)
-    actor = make_actor(spec, info.action_low, info.action_high, seed=seed)
-    save_policy(path, PolicyCard(env, spec, info.action_low, info.action_high, seed=seed), actor.state_dict())
-    return path
 
 
 class StatusLog:

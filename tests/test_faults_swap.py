@@ -20,11 +20,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from policies.arch import ActorSpec
-from policies.networks import make_actor
-from policies.policy_file import MAX_FILE_BYTES, PolicyCard, load_policy, save_policy
+from policies.policy_file import MAX_FILE_BYTES, load_policy
 from qmlp_ros.bag.reader import read_run_metadata
-from sim_bridge.envs import env_info
+from qmlp_ros.testing import random_policy as small_policy
 from tests.ros_helpers import qmlp_cmd, wait_for
 
 pytestmark = [pytest.mark.ros]
@@ -32,12 +30,6 @@ ENV = "HalfCheetah-v5"
 DT_NS = 50_000_000
 
 
-def small_policy(path: Path, env: str = ENV, seed: int = 0) -> Path:
-    info = env_info(env)
-    spec = ActorSpec.build("qmlp", info.obs_dim, info.act_dim, 32, kappa=1.0)
-    actor = make_actor(spec, info.action_low, info.action_high, seed=seed)
-    save_policy(path, PolicyCard(env, spec, info.action_low, info.action_high, seed=seed), actor.state_dict())
-    return path
 
 
 class MarkerPayload:

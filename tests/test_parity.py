@@ -8,25 +8,16 @@ import subprocess
 
 import pytest
 
-from policies.arch import ActorSpec
-from policies.networks import make_actor
-from policies.policy_file import PolicyCard, save_policy
 from qmlp_ros.bag.analysis import read_records
 from qmlp_ros.parity import Difference, ParityConfig, check_parity, first_difference, mismatched
+from qmlp_ros.testing import random_policy
 from sim_bridge.core import SimCore
-from sim_bridge.envs import env_info
 from tests.ros_helpers import qmlp_cmd
 
 STEPS = {"HalfCheetah-v5": 120, "Hopper-v5": 150}
 """--max-episode-steps per env: short episodes (a random Hopper falls well before 150)"""
 
 
-def random_policy(path, env: str, kind: str, seed: int = 0):
-    info = env_info(env)
-    spec = ActorSpec.build(kind, info.obs_dim, info.act_dim, 32, kappa=1.0 if kind == "qmlp" else None)
-    actor = make_actor(spec, info.action_low, info.action_high, seed=seed)
-    save_policy(path, PolicyCard(env, spec, info.action_low, info.action_high, seed=seed), actor.state_dict())
-    return path
 
 
 def test_mismatched_names_missing_and_differing_episodes():

@@ -14,12 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from policies.arch import ActorSpec
-from policies.networks import make_actor
-from policies.policy_file import PolicyCard, load_policy, save_policy
+from policies.policy_file import load_policy
+from qmlp_ros.testing import random_policy
 from sim_bridge import topics as T
 from sim_bridge.core import SimCore
-from sim_bridge.envs import env_info
 from training.evaluate import run_episodes
 
 pytestmark = [pytest.mark.ros]
@@ -49,12 +47,6 @@ def decent_policy(tmp_path_factory) -> tuple[Path, str, int]:
     return out / "run" / "best.safetensors", "Pendulum-v1", 200
 
 
-def random_policy(path: Path, env: str = "HalfCheetah-v5", seed: int = 0) -> Path:
-    info = env_info(env)
-    spec = ActorSpec.build("qmlp", info.obs_dim, info.act_dim, 32, kappa=1.0)
-    actor = make_actor(spec, info.action_low, info.action_high, seed=seed)
-    save_policy(path, PolicyCard(env, spec, info.action_low, info.action_high, seed=seed), actor.state_dict())
-    return path
 
 
 @pytest.mark.timeout(150)

@@ -11,15 +11,13 @@ import time
 import numpy as np
 import pytest
 
-from policies.arch import ActorSpec
-from policies.networks import make_actor
-from policies.policy_file import PolicyCard, load_policy, save_policy
+from policies.policy_file import load_policy
 from qmlp_ros.bag.analysis import analyze, read_records
 from qmlp_ros.bag.reader import iter_messages, message_counts, read_run_metadata, read_summary
 from qmlp_ros.swap_client import swap
+from qmlp_ros.testing import random_policy
 from sim_bridge import topics as T
 from sim_bridge.core import SimCore
-from sim_bridge.envs import env_info
 from tests.ros_helpers import qmlp_cmd, wait_for
 from training.evaluate import run_episodes
 
@@ -27,12 +25,6 @@ pytestmark = [pytest.mark.ros]
 ENV = "HalfCheetah-v5"
 
 
-def random_policy(path, seed):
-    info = env_info(ENV)
-    spec = ActorSpec.build("qmlp", info.obs_dim, info.act_dim, 64, kappa=1.0)
-    actor = make_actor(spec, info.action_low, info.action_high, seed=seed)
-    save_policy(path, PolicyCard(ENV, spec, info.action_low, info.action_high, seed=seed), actor.state_dict())
-    return path
 
 
 def sim(tmp_path, *args, timeout=240):
