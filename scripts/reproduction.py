@@ -1,0 +1,177 @@
+"""Write REPRODUCTION.md from the run results committed under results/runs/.
+
+    .venv/bin/python scripts/reproduction.py [--budget STEPS] [--robustness-episodes N]
+    .venv/bin/python scripts/reproduction.py --collect runs/     # first copy finished runs in
+
+`--collect DIR` copies each run's config.json, progress.csv and best.safetensors (no
+buffers, no checkpoints) from DIR into results/runs/, so that the tables can be rebuilt
+from git alone. The tables are `qmlp report` (Tables I-II) and `qmlp robustness` (III-IV)
+over those runs, cut at a common `--budget` (default: the largest step every seed of a
+compared pair has reached), with the paper's own figures beside them and a verdict per row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from training import report, robustness  # noqa: E402
+from training.runs import find_runs, group_runs  # noqa: E402
+
+RESULTS = ROOT / "results" / "runs"
+PLOTS = ROOT / "results" / "plots"
+
+# The paper's Tables I and II (v3 envs, 1M steps, 5 seeds): (top Q-MLP, top MLP, steps Q, steps MLP)
+PAPER = {
+    ("HalfCheetah", "td3"): (10295.54, 9247.73, "630k", "995k", "11.33%", "36.68%"),
+    ("HalfCheetah", "sac"): (11301.82, 10884.99, "815k", "975k", "3.83%", "16.41%"),
+    ("Hopper", "td3"): (3437.87, 3384.06, "720k", "990k", "1.59%", "27.27%"),
+    ("Hopper", "sac"): (3525.81, 3470.89, "515k", "795k", "1.58%", "35.22%"),
+    ("Ant", "td3"): (3847.40, 3317.29, "575k", "970k", "15.98%", "40.72%"),
+    ("Walker2d", "td3"): (4159.95, 3485.84, "565k", "910k", "19.34%", "37.91%"),
+}
+
+
+def collect(src: Path) -> None:
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    for run in sorted(p for p in src.iterdir() if (p / "config.json").is_file()):
+        dest = RESULTS / run.name
+        dest.mkdir(exist_ok=True)
+        for name in ("config.json", "progress.csv", "best.safetensors"):
+            if (run / name).is_file():
+                shutil.copyfile(run / name, dest / name)
+        print(f"collected {run.name}")
+
+
+def group_budgets(runs) -> dict[tuple[str, str], int]:
+    """(env, algo) -> the last step every run of that env and algorithm has reached."""
+    out: dict[tuple[str, str], int] = {}
+    for r in runs:
+        k = (r.config["env"], r.config["algo"])
+        out[k] = min(out.get(k, 1 << 62), int(r.curve().steps.max()))
+    return out
+
+
+def truncated_copies(budgets: dict[tuple[str, str], int], tmp: Path) -> list[Path]:
+    """Run dirs cut at their (env, algo) budget (progress rows after it dropped), in `tmp`."""
+    out = []
+    for run in sorted(RESULTS.iterdir()):
+        if not (run / "progress.csv").is_file():
+            continue
+        cfg = json.loads((run / "config.json").read_text())
+        budget = budgets[(cfg["env"], cfg["algo"])]
+        d = tmp / run.name
+        d.mkdir(parents=True)
+        shutil.copyfile(run / "config.json", d / "config.json")
+        with open(run / "progress.csv") as f, open(d / "progress.csv", "w", newline="") as g:
+            rows = list(csv.reader(f))
+            w = csv.writer(g)
+            w.writerow(rows[0])
+            w.writerows(r for r in rows[1:] if int(float(r[0])) <= budget)
+        if (run / "best.safetensors").is_file():
+            shutil.copyfile(run / "best.safetensors", d / "best.safetensors")
+        out.append(d)
+    return out
+
+
+def per_seed_tops(runs) -> dict:
+    """(env, algo, actor) -> array of each seed's best evaluation (runs already cut at the budget)."""
+    return {key: np.array([float(r.curve().returns.max()) for r in rs]) for key, rs in group_runs(runs).items()}
+
+
+def verdict(q: np.ndarray, m: np.ndarray, paper_says_q_better: bool = True) -> str:
+    diff = q.mean() - m.mean()
+    spread = max(q.std(), m.std())
+    if len(q) < 3 or len(m) < 3:
+        return f"fewer than 3 seeds ({len(q)} vs {len(m)}): no evidence either way"
+    if abs(diff) <= spread:
+        return f"difference {diff:+.0f} within the seed spread ({spread:.0f}): no evidence either way"
+    agrees = (diff > 0) == paper_says_q_better
+    return f"difference {diff:+.0f} beyond the seed spread ({spread:.0f}): " + (
+        "agrees with the paper" if agrees else "contradicts the paper")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--collect", metavar="DIR", help="copy run results from DIR into results/runs first")
+    ap.add_argument("--budget", type=int, help="compare at this many env steps (default: per env and algorithm, "
+                    "the last step all its runs reached)")
+    ap.add_argument("--robustness-episodes", type=int, default=10)
+    ap.add_argument("--no-robustness", action="store_true")
+    args = ap.parse_args()
+    if args.collect:
+        collect(Path(args.collect))
+    import tempfile
+
+    all_runs = find_runs([RESULTS])
+    budgets = group_budgets(all_runs)
+    if args.budget:
+        budgets = {k: min(v, args.budget) for k, v in budgets.items()}
+    with tempfile.TemporaryDirectory() as t:
+        runs = find_runs(truncated_copies(budgets, Path(t)))
+        rep = report.build_report(runs)
+        PLOTS.mkdir(parents=True, exist_ok=True)
+        plots = report.plot_curves(rep.curves, PLOTS, k=8)
+        tops = per_seed_tops(runs)
+        rob_md = ""
+        if not args.no_robustness:
+            evals = robustness.measure(runs, episodes=args.robustness_episodes)
+            rob_md = robustness.to_markdown(evals, args.robustness_episodes).replace("# Noise robustness\n", "")
+            rob_md = rob_md.replace("\n## ", "\n### ")
+            robustness.plot(evals, PLOTS)
+    lines = [
+        "# Reproduction: the paper's comparisons rerun with this code",
+        "",
+        "Generated by `scripts/reproduction.py` from the runs in `results/runs/` (each run's",
+        "config.json, progress.csv and best actor; the command of every run is its config: `qmlp",
+        "train --env E --algo A --actor K --preset paper --seed S --steps N`). Tables I-II are",
+        "`qmlp report`, Tables III-IV `qmlp robustness`, over these runs cut at the budget below.",
+        "",
+        "**Budget per run**: " + ", ".join(f"{e} {a.upper()} {b:,} env steps" for (e, a), b in sorted(budgets.items()))
+        + " (the paper: 1M steps, 5 seeds, v3 envs; here v5 envs).",
+        "",
+        "## Verdicts, row by row",
+        "",
+        "| env | algo | seeds (Q-MLP / MLP) | our Q-MLP top | our MLP top | ours: improvement | paper (1M): Q-MLP / MLP top, improvement | verdict |",
+        "|---|---|---|---:|---:|---:|---|---|",
+    ]
+    for c in rep.comparisons:
+        if c.actor != "qmlp":
+            continue
+        fam = c.env.split("-v")[0]
+        p = PAPER.get((fam, c.algo))
+        q, m = tops.get((c.env, c.algo, "qmlp")), tops.get((c.env, c.algo, "mlp"))
+        paper = f"{p[0]:,.0f} / {p[1]:,.0f}, {p[4]}" if p else "-"
+        lines.append(f"| {c.env} | {c.algo.upper()} | {c.n_seeds} / {c.base_n_seeds} | {c.top:,.0f} | "
+                     f"{c.base_top:,.0f} | {report.fmt_pct(c.improvement)} | {paper} | {verdict(q, m)} |")
+    lines += ["", "Verdict rule: the difference of the seed means of each seed's best evaluation, against the",
+              "larger of the two seed standard deviations; within it is \"no evidence either way\".", "",
+              "## Tables I and II (ours)", "", "#" + ("## Table I" + report.to_markdown(rep).split("## Table I", 1)[1])
+              .replace("\n## ", "\n### "), ""]
+    if rob_md:
+        lines += ["## Tables III and IV (ours)", "",
+                  "Each seed's `best.safetensors` is its best evaluation over all of its training so far,",
+                  "which for a run longer than the budget (e.g. a seed trained to 300k) lies past the",
+                  "budget; both actors' seeds are treated alike.", "", rob_md, ""]
+    lines += ["## Status", "", "Runs still training when this was generated continue with `qmlp train --resume`; rerun",
+              "`scripts/reproduction.py --collect runs/` to refresh. The full protocol is",
+              "`qmlp sweep configs/paper-full.yaml` (120M steps; `--backend ray --address ADDR` on a cluster).", ""]
+    lines += ["## Learning curves", ""] + [f"![{p.stem}](results/plots/{p.name})" for p in plots]
+    text = "\n".join(lines).replace("](curves-", "](results/plots/curves-") + "\n"
+    (ROOT / "REPRODUCTION.md").write_text(text)
+    print(f"wrote REPRODUCTION.md (budgets {budgets}, {len(all_runs)} runs)")
+    print(json.dumps({f"{k[0]}/{k[1]}/{k[2]}": v.round(1).tolist() for k, v in tops.items()}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
