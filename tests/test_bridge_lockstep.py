@@ -172,17 +172,17 @@ def test_clock_monotonic_across_resets_services_and_parameters(procs, client):
     assert call(me, SetBool, T.SRV_PAUSE, SetBool.Request(data=True)).success
     me.spin_until(lambda: me.status.get("state") == "paused", 5, "paused status")
 
-    def quiet():
+    def quiet():  # a full second without a step: a loaded machine may deliver the last ones late
         k = len(me.steps)
-        me.pump(0.3)
+        me.pump(1.0)
         return len(me.steps) == k
 
-    wait_for(quiet, 5, what="the steps to stop")
+    wait_for(quiet, 10, what="the steps to stop")
     n = len(me.steps)
     r = call(me, Trigger, T.SRV_STEP, Trigger.Request())
     assert r.success and "3 step" in r.message
     me.spin_until(lambda: len(me.steps) >= n + 3, 5, "three steps")
-    me.pump(0.3)
+    me.pump(1.0)
     assert len(me.steps) == n + 3, [tuple(s[3:6]) for s in me.steps[n - 3:]]
     # reset mid-episode with a chosen seed: (paused, so that no episode ends meanwhile) set
     # `seed`, call reset, resume
