@@ -11,8 +11,6 @@ from __future__ import annotations
 import os
 import random
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -21,6 +19,8 @@ import pytest
 import torch
 
 from policies.policy_file import load_policy
+from tests.train_helpers import last_eval_step
+from tests.train_helpers import train_child as start
 from training.buffer import ReplayBuffer
 from training.progress import read_progress
 
@@ -96,19 +96,8 @@ KILLS = 3
 KILL_SEED = 9
 
 
-def start(args: list[str], log: Path) -> subprocess.Popen:
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    with open(log, "ab") as f:
-        return subprocess.Popen([sys.executable, "-m", "qmlp_ros", "train", *args], stdout=f,
-                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
 
 
-def last_eval_step(run: Path) -> int:
-    try:
-        lines = (run / "progress.csv").read_text().splitlines()
-        return int(lines[-1].split(",")[0]) if len(lines) > 1 else -1
-    except (FileNotFoundError, ValueError, IndexError):
-        return -1
 
 
 @pytest.mark.timeout(240)

@@ -9,14 +9,14 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
 from policies.policy_file import load_policy
+from tests.train_helpers import last_eval_step
+from tests.train_helpers import train_child as child
 from training.config import TrainConfig
 from training.loop import train
 from training.progress import read_progress
@@ -44,18 +44,8 @@ def latest_step(run_dir: Path) -> int:
         return -1
 
 
-def last_eval_step(run_dir: Path) -> int:
-    try:
-        lines = (run_dir / "progress.csv").read_text().splitlines()
-        return int(lines[-1].split(",")[0]) if len(lines) > 1 else -1
-    except (FileNotFoundError, ValueError, IndexError):
-        return -1
 
 
-def child(args: list[str], log: Path) -> subprocess.Popen:
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    return subprocess.Popen([sys.executable, "-m", "qmlp_ros", "train", *args], stdout=open(log, "wb"),  # noqa: SIM115
-                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
 
 
 @pytest.fixture(scope="module")

@@ -44,7 +44,7 @@ from .checkpoint import load_checkpoint, save_checkpoint
 from .config import TrainConfig
 from .evaluate import evaluate
 from .loop import EVAL_SEED_OFFSET, actor_spec, make_agent, numpy_actor_of
-from .progress import ProgressLog
+from .progress import ProgressLog, record_evaluation
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -197,15 +197,10 @@ class BatchedTrainer:
         sps = (self.t - t0) / (now - w0) if self.t > t0 else 0.0  # env steps per second of each seed
         self._mark = (self.t, now)
         for k, (r, res) in enumerate(zip(self.runs, results, strict=True)):
-            row = {"step": self.t, "eval_mean_return": res.mean, "eval_std_return": res.std,
-                   "eval_mean_length": res.mean_length, "episodes": r.episodes, "updates": self.agent.updates,
-                   "wall_time_s": now - self.t_start_wall, "steps_per_s": sps}
-            r.progress.write(row)
-            r.last_eval = row
-            r.tb.add_scalar("eval/mean_return", res.mean, self.t)
-            r.tb.add_scalar("perf/steps_per_s", sps, self.t)
-            for name, v in self.agent.last.items():
-                r.tb.add_scalar(f"train/{name}", float(v[k]), self.t)
+            r.last_eval = record_evaluation(
+                r.progress, r.tb, self.t, res, episodes=r.episodes, updates=self.agent.updates,
+                wall_s=now - self.t_start_wall, steps_per_s=sps,
+                losses={name: float(v[k]) for name, v in self.agent.last.items()})
             if res.mean > r.best_return:
                 r.best_return = res.mean
                 self._save_actor(k, "best.safetensors", res.mean)

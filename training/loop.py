@@ -34,7 +34,7 @@ from .buffer import ReplayBuffer
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import TrainConfig
 from .evaluate import evaluate
-from .progress import ProgressLog
+from .progress import ProgressLog, record_evaluation
 
 EVAL_SEED_OFFSET = 10_000
 """evaluation episodes of a run seeded s use seeds s + 10_000 + i: apart from training's"""
@@ -161,15 +161,9 @@ class Trainer:
         t0, w0 = self._mark
         sps = (self.t - t0) / (now - w0) if self.t > t0 else 0.0
         self._mark = (self.t, now)
-        row = {"step": self.t, "eval_mean_return": res.mean, "eval_std_return": res.std,
-               "eval_mean_length": res.mean_length, "episodes": self.episodes, "updates": self.agent.updates,
-               "wall_time_s": now - self.t_start_wall, "steps_per_s": sps}
-        self.progress.write(row)
-        self.last_eval = row
-        self.tb.add_scalar("eval/mean_return", res.mean, self.t)
-        self.tb.add_scalar("perf/steps_per_s", sps, self.t)
-        for k, v in self.agent.last.items():
-            self.tb.add_scalar(f"train/{k}", float(v), self.t)
+        self.last_eval = record_evaluation(
+            self.progress, self.tb, self.t, res, episodes=self.episodes, updates=self.agent.updates,
+            wall_s=now - self.t_start_wall, steps_per_s=sps, losses={k: float(v) for k, v in self.agent.last.items()})
         if res.mean > self.best_return:
             self.best_return = res.mean
             self._save_actor("best.safetensors", res.mean)

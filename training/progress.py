@@ -40,3 +40,20 @@ def _fmt(v) -> str:
 def read_progress(path: Path) -> list[dict]:
     with open(path, newline="") as f:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def record_evaluation(progress: ProgressLog, tb, step: int, res, *, episodes: int, updates: int, wall_s: float,
+                      steps_per_s: float, losses: dict[str, float]) -> dict:
+    """Write one evaluation (progress.csv row and TensorBoard scalars) and return the row.
+
+    `res` is a training.evaluate.EvalResult; `losses` the agent's last training scalars.
+    """
+    row = {"step": step, "eval_mean_return": res.mean, "eval_std_return": res.std,
+           "eval_mean_length": res.mean_length, "episodes": episodes, "updates": updates,
+           "wall_time_s": wall_s, "steps_per_s": steps_per_s}
+    progress.write(row)
+    tb.add_scalar("eval/mean_return", res.mean, step)
+    tb.add_scalar("perf/steps_per_s", steps_per_s, step)
+    for name, v in losses.items():
+        tb.add_scalar(f"train/{name}", v, step)
+    return row
