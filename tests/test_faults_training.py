@@ -96,8 +96,10 @@ KILLS = 3
 KILL_SEED = 9
 
 
-
-
+def resumed_at(text: str) -> int:
+    """The step of the last "resumed DIR at step N" line of a training log."""
+    line = [ln for ln in text.splitlines() if ln.startswith("resumed ")][-1]
+    return int(line.split(" at step ")[1].split()[0].replace(",", ""))
 
 
 @pytest.mark.timeout(240)
@@ -107,18 +109,25 @@ def test_three_sigkills_at_random_points_then_resume_to_completion(tmp_path):
     args = [f"--{k.replace('_', '-')}={v}" for k, v in CFG.items()] + [f"--out={run}"]
     killed_at = []
     for i in range(KILLS):
-        # a random point: once the run has evaluated past a random step, plus a random delay (so the
-        # kill lands anywhere: in an update, an evaluation, a checkpoint's writes)
-        # (past the first checkpoint, at step 200, and short of the end)
-        target = rng.randrange(250 + 300 * i, 350 + 300 * i)
-        delay = rng.uniform(0.0, 0.3)
+        # a random point: once this process has evaluated a random number of steps past where it
+        # started (the first run past its first checkpoint, at step 200), plus a short random delay,
+        # so the kill lands anywhere: in an update, an evaluation, a checkpoint's writes. A resumed
+        # run is only timed from its "resumed" line: before it, progress.csv still holds the killed
+        # run's rows, and a fast machine would kill the new process before it resumed at all.
+        gap = rng.randrange(50, 150) + (200 if i == 0 else 0)
+        delay = rng.uniform(0.0, 0.05)
         proc = start(args if i == 0 else [f"--resume={run}"], log)
         try:
             deadline = time.monotonic() + 90
+            while log.read_text().count("resumed ") < i:
+                assert proc.poll() is None, f"run {i} ended before resuming:\n" + log.read_text()[-2000:]
+                assert time.monotonic() < deadline, f"run {i} never resumed"
+                time.sleep(0.01)
+            target = (resumed_at(log.read_text()) if i else 0) + gap
             while last_eval_step(run) < target:
                 assert proc.poll() is None, f"run {i} ended early:\n" + log.read_text()[-2000:]
                 assert time.monotonic() < deadline, f"run {i} never evaluated step {target}"
-                time.sleep(0.02)
+                time.sleep(0.005)
             time.sleep(delay)
             os.kill(proc.pid, signal.SIGKILL)
             assert proc.wait(timeout=10) == -signal.SIGKILL
