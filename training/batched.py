@@ -200,7 +200,7 @@ class BatchedTrainer:
             r.last_eval = record_evaluation(
                 r.progress, r.tb, self.t, res, episodes=r.episodes, updates=self.agent.updates,
                 wall_s=now - self.t_start_wall, steps_per_s=sps,
-                losses={name: float(v[k]) for name, v in self.agent.last.items()})
+                losses={name: float(v[k]) for name, v in self.agent.losses().items()})
             if res.mean > r.best_return:
                 r.best_return = res.mean
                 self._save_actor(k, "best.safetensors", res.mean)

@@ -153,7 +153,9 @@ class StackedCritics:
         """
         h1 = torch.bmm(x, p["W0"]).add_(p["b0"]).relu_()
         h2 = torch.bmm(h1, p["W1"]).add_(p["b1"]).relu_()
-        return torch.bmm(h2, p["W2"]).add_(p["b2"]), (x, h1, h2)
+        # the output layer (h -> 1) as multiply-and-sum: a matmul with one output column is the slow case
+        q = torch.mul(h2, p["W2"].transpose(1, 2)).sum(-1, keepdim=True).add_(p["b2"])
+        return q, (x, h1, h2)
 
     @staticmethod
     def backward(p: dict[str, Tensor], saved: tuple[Tensor, Tensor, Tensor], dq: Tensor,
@@ -164,9 +166,10 @@ class StackedCritics:
         """
         x, h1, h2 = saved
         if g is not None:
-            torch.bmm(h2.transpose(1, 2), dq, out=g["W2"])
+            torch.sum(h2 * dq, 1, keepdim=True, out=g["W2"].transpose(1, 2))  # h2^T dq, one column
             torch.sum(dq, 1, keepdim=True, out=g["b2"])
-        d2 = torch.ops.aten.threshold_backward(torch.bmm(dq, p["W2"].transpose(1, 2)), h2, 0)
+        # dq (m, B, 1) @ W2^T (m, 1, h) is an outer product: a broadcast multiply, not a K = 1 matmul
+        d2 = torch.ops.aten.threshold_backward(torch.mul(dq, p["W2"].transpose(1, 2)), h2, 0)
         if g is not None:
             torch.bmm(h1.transpose(1, 2), d2, out=g["W1"])
             torch.sum(d2, 1, keepdim=True, out=g["b1"])
@@ -183,6 +186,8 @@ def critic_input(obs: Tensor, action: Tensor, per_seed: int) -> Tensor:
     if per_seed == 1:
         return x
     K, B, d = x.shape
+    if K == 1:
+        return x.expand(per_seed, B, d)  # a view: bmm reads the one copy for both critics
     return x.unsqueeze(1).expand(K, per_seed, B, d).reshape(K * per_seed, B, d)
 
 

@@ -163,7 +163,7 @@ class Trainer:
         self._mark = (self.t, now)
         self.last_eval = record_evaluation(
             self.progress, self.tb, self.t, res, episodes=self.episodes, updates=self.agent.updates,
-            wall_s=now - self.t_start_wall, steps_per_s=sps, losses={k: float(v) for k, v in self.agent.last.items()})
+            wall_s=now - self.t_start_wall, steps_per_s=sps, losses={k: float(v) for k, v in self.agent.losses().items()})
         if res.mean > self.best_return:
             self.best_return = res.mean
             self._save_actor("best.safetensors", res.mean)

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from policies.arch import ActorSpec
 from policies.networks import LOG_STD_MAX, LOG_STD_MIN
@@ -48,6 +49,7 @@ class SAC(StackedAgent):
         mean, log_std = pre[:, : self.act_dim], np.clip(pre[:, self.act_dim :], LOG_STD_MIN, LOG_STD_MAX)
         return np.tanh(mean + np.exp(log_std) * eps) * self._scale_np + self._offset_np
 
+    @torch.inference_mode()
     def update(self, b: Batch) -> None:
         cfg, K, B = self.cfg, self.K, b.obs.shape[1]
         actor, pc = self.actor, self.critic.flat.p
@@ -59,7 +61,6 @@ class SAC(StackedAgent):
         y = b.reward + b.not_done * cfg.gamma * (q_next.view(K, 2, B, 1).amin(1) - alpha * next_logp)
         q, saved = Q.forward(pc, critic_input(b.obs, b.action, 2))
         diff = q.view(K, 2, B, 1) - y.unsqueeze(1)
-        critic_loss = diff.square().mean(dim=(2, 3)).sum(1)
         Q.backward(pc, saved, diff.mul_(2.0 / B).view(2 * K, B, 1), self.critic.flat.g)
         self.critic_opt.step()
         # --- actor: minimise alpha log pi(a|s) - min_i Q_i(s, a), a ~ pi(.|s) reparameterised ---
@@ -79,5 +80,13 @@ class SAC(StackedAgent):
         # --- targets ---
         polyak_update(self.critic_target, self.critic.flat, cfg.tau)
         self.updates += 1
-        actor_loss = (alpha * logp).mean(dim=(1, 2)) - q_min.mean(dim=(1, 2, 3))
-        self.last.update(critic_loss=critic_loss, actor_loss=actor_loss, alpha=alpha.view(K))
+        self._for_losses = {"diff": diff, "B": B, "alpha": alpha, "logp": logp, "q_min": q_min}
+
+    def losses(self) -> dict[str, Tensor]:
+        """The last update's losses per seed (K,): critic mse(Q1, y) + mse(Q2, y), actor, and alpha."""
+        if not self._for_losses:
+            return {}
+        f = self._for_losses
+        return {"critic_loss": f["diff"].mul(f["B"] / 2.0).square().mean(dim=(2, 3)).sum(1),
+                "actor_loss": (f["alpha"] * f["logp"]).mean(dim=(1, 2)) - f["q_min"].mean(dim=(1, 2, 3)),
+                "alpha": f["alpha"].view(self.K)}

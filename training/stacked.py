@@ -222,7 +222,8 @@ class StackedAgent:
         self.critic_opt = Adam(self.critic.flat, cfg.critic_lr)
         self.obs_dim, self.act_dim = spec.obs_dim, spec.act_dim
         self.updates = 0
-        self.last: dict[str, Tensor] = {}
+        self._for_losses: dict = {}
+        """what the last update leaves for `losses()` (computed only when asked: evaluations)"""
 
     def randn(self, B: int) -> Tensor:
         """(K, B, act_dim) standard normal draws, seed k's from seed k's generator."""

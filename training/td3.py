@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from policies.arch import ActorSpec
 
@@ -43,6 +44,17 @@ class TD3(StackedAgent):
         noise = np.stack([rng.normal(0.0, self.cfg.expl_noise, self.act_dim) for rng in rngs]).astype(np.float32)
         return np.clip(a + noise * self._scale_np, self._low_np, self._high_np)
 
+    def losses(self) -> dict[str, Tensor]:
+        """The last update's losses per seed (K,): critic mse(Q1, y) + mse(Q2, y), actor -mean Q1(s, pi(s))."""
+        out = {}
+        if "critic" in self._for_losses:
+            diff, B = self._for_losses["critic"]
+            out["critic_loss"] = diff.mul(B / 2.0).square().mean(dim=(2, 3)).sum(1)
+        if "actor" in self._for_losses:
+            out["actor_loss"] = -self._for_losses["actor"].mean(dim=(1, 2))
+        return out
+
+    @torch.inference_mode()
     def update(self, b: Batch) -> None:
         cfg, K, B = self.cfg, self.K, b.obs.shape[1]
         actor, pc = self.actor, self.critic.flat.p
@@ -54,11 +66,10 @@ class TD3(StackedAgent):
         y = b.reward + b.not_done * cfg.gamma * q_next.view(K, 2, B, 1).amin(1)
         q, saved = Q.forward(pc, critic_input(b.obs, b.action, 2))
         diff = q.view(K, 2, B, 1) - y.unsqueeze(1)
-        critic_loss = diff.square().mean(dim=(2, 3)).sum(1)  # per seed: mse(Q1, y) + mse(Q2, y)
         Q.backward(pc, saved, diff.mul_(2.0 / B).view(2 * K, B, 1), self.critic.flat.g)  # d loss / d Q
         self.critic_opt.step()
         self.updates += 1
-        self.last["critic_loss"] = critic_loss
+        self._for_losses["critic"] = (diff, B)  # diff now holds (2 / B) (Q - y)
         if self.updates % cfg.policy_delay:
             return
         # --- actor: maximise Q1(s, pi(s)); backpropagate through Q1 to the action, then the actor ---
@@ -69,7 +80,7 @@ class TD3(StackedAgent):
         dx = Q.backward(q1p, saved, torch.full_like(q1, -1.0 / B), None, need_input_grad=True)
         actor.backward_action(pa, a_saved, dx[..., self.obs_dim:], actor.flat.g)
         self.actor_opt.step()
-        self.last["actor_loss"] = -q1.mean(dim=(1, 2))
+        self._for_losses["actor"] = q1
         # --- targets ---
         polyak_update(self.actor_target, self.actor.flat, cfg.tau)
         polyak_update(self.critic_target, self.critic.flat, cfg.tau)
