@@ -9,8 +9,9 @@ SAC: automatic entropy tuning from alpha 1, target entropy -|A|). The actor is t
 MLP on both sides (SB3's MlpPolicy); this project's Q-MLP actor (paper preset) is an extra row.
 Both start with `--warmup` steps of uniform-random actions (learning starts there) and are
 then timed over `--steps` env steps: the whole loop (act, env step, store, sample, update),
-no evaluation. torch runs on 1 thread on both sides (2 threads are slower on this machine;
---sb3-threads changes SB3's).
+no evaluation. torch runs on `--threads` threads on both sides (default 1: the setting for
+runs two at a time on 2 cores; `--threads 2` compares a lone run on both cores; --sb3-threads
+changes SB3's alone).
 
 Seed-batched training (`--seeds K`, default 5) is compared with separate runs on both cores:
   separate: two single-seed processes at once, aggregate = sum of their steps/s (the steady
@@ -83,7 +84,7 @@ def worker_ours(a) -> dict:
 
     from training.loop import Trainer
 
-    cfg = ours_config(a.algo, a.actor, a.warmup, a.steps, a.buffer)
+    cfg = ours_config(a.algo, a.actor, a.warmup, a.steps, a.buffer, threads=a.threads)
 
     class Timed(Trainer):
         marks: list[tuple[int, float, float]] = []
@@ -213,14 +214,15 @@ def main() -> int:
     ap.add_argument("--no-qmlp", action="store_true", help="skip the extra Q-MLP rows")
     ap.add_argument("--no-memory", action="store_true", help="skip the full-buffer RSS runs")
     ap.add_argument("--two-threads", action="store_true", help="also: all K seeds in 1 process on 2 torch threads")
-    ap.add_argument("--sb3-threads", type=int, default=1, help="torch threads of the SB3 runs")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads of both sides in the comparison with SB3 (seed-batched runs: 1 per process)")
+    ap.add_argument("--sb3-threads", type=int, default=None, help="torch threads of the SB3 runs (default: --threads)")
     # worker arguments
     ap.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
     ap.add_argument("--algo", default="td3", help=argparse.SUPPRESS)
     ap.add_argument("--actor", default="mlp", help=argparse.SUPPRESS)
     ap.add_argument("--buffer", type=int, default=1_000_000, help=argparse.SUPPRESS)
     ap.add_argument("--k", type=int, default=1, help=argparse.SUPPRESS)
-    ap.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
     ap.add_argument("--first-seed", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--fill-buffer", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--obs-dim", type=int, default=17, help=argparse.SUPPRESS)
@@ -234,7 +236,8 @@ def main() -> int:
 
     load = os.getloadavg()
     print(f"# train_speed: {ENV}, {a.warmup} warm-up + {a.steps} timed steps, {a.repeats} repeats, "
-          f"load average at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, {os.cpu_count()} CPUs", flush=True)
+          f"load average at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, {os.cpu_count()} CPUs, "
+          f"torch threads: ours {a.threads}, SB3 {a.sb3_threads or a.threads}", flush=True)
     algos = a.algos.split(",")
     rows: dict[str, list[dict]] = {}
     common = dict(warmup=a.warmup, steps=a.steps)
@@ -245,7 +248,7 @@ def main() -> int:
                 order.reverse()
             for kind, actor in order:
                 key = f"{algo} {kind} {actor}"
-                extra = {"sb3_threads": a.sb3_threads} if kind == "sb3" else {}
+                extra = {"sb3_threads": a.sb3_threads or a.threads} if kind == "sb3" else {"threads": a.threads}
                 r = run_one(kind, algo=algo, actor=actor, **common, **extra)
                 rows.setdefault(key, []).append(r)
                 print(f"  repeat {rep + 1}  {key:18s} {r['steps_per_s']:7.1f} steps/s  "

@@ -58,7 +58,8 @@ class SAC(StackedAgent):
         pa = actor.flat.p
         next_a, next_logp, _ = actor.sample(pa, b.next_obs, self.randn(B))
         q_next, _ = Q.forward(self.critic_target.p, critic_input(b.next_obs, next_a, 2))
-        y = b.reward + b.not_done * cfg.gamma * (q_next.view(K, 2, B, 1).amin(1) - alpha * next_logp)
+        soft_next = torch.addcmul(q_next.view(K, 2, B, 1).amin(1), alpha, next_logp, value=-1.0)
+        y = torch.addcmul(b.reward, b.not_done, soft_next, value=cfg.gamma)
         q, saved = Q.forward(pc, critic_input(b.obs, b.action, 2))
         diff = q.view(K, 2, B, 1) - y.unsqueeze(1)
         Q.backward(pc, saved, diff.mul_(2.0 / B).view(2 * K, B, 1), self.critic.flat.g)

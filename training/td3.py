@@ -37,6 +37,7 @@ class TD3(StackedAgent):
         self.opts = {"actor_opt": (self.actor_opt, self.actor.flat), "critic_opt": (self.critic_opt, self.critic.flat)}
         self._scale_np, self._offset_np = self.actor.scale.numpy(), self.actor.offset.numpy()
         self._low_np, self._high_np = self.actor.low.numpy(), self.actor.high.numpy()
+        self._q1p = members(self.critic.flat.p, slice(0, None, 2))  # the first critic of every seed (views)
 
     def act(self, obs: np.ndarray, rngs: list[np.random.Generator]) -> np.ndarray:
         """Exploration actions (K, act): actor + N(0, expl_noise * scale), clipped to the bounds."""
@@ -63,7 +64,7 @@ class TD3(StackedAgent):
         noise = torch.maximum(torch.minimum(noise, self.noise_clip), -self.noise_clip)
         next_a = torch.clamp(actor.forward(self.actor_target.p, b.next_obs) + noise, actor.low, actor.high)
         q_next, _ = Q.forward(self.critic_target.p, critic_input(b.next_obs, next_a, 2))
-        y = b.reward + b.not_done * cfg.gamma * q_next.view(K, 2, B, 1).amin(1)
+        y = torch.addcmul(b.reward, b.not_done, q_next.view(K, 2, B, 1).amin(1), value=cfg.gamma)
         q, saved = Q.forward(pc, critic_input(b.obs, b.action, 2))
         diff = q.view(K, 2, B, 1) - y.unsqueeze(1)
         Q.backward(pc, saved, diff.mul_(2.0 / B).view(2 * K, B, 1), self.critic.flat.g)  # d loss / d Q
@@ -75,7 +76,7 @@ class TD3(StackedAgent):
         # --- actor: maximise Q1(s, pi(s)); backpropagate through Q1 to the action, then the actor ---
         pa = actor.flat.p
         a, a_saved = actor.forward_train(pa, b.obs)
-        q1p = members(pc, slice(0, None, 2))  # the first critic of every seed
+        q1p = self._q1p
         q1, saved = Q.forward(q1p, critic_input(b.obs, a, 1))
         dx = Q.backward(q1p, saved, torch.full_like(q1, -1.0 / B), None, need_input_grad=True)
         actor.backward_action(pa, a_saved, dx[..., self.obs_dim:], actor.flat.g)
