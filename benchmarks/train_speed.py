@@ -153,7 +153,11 @@ def worker_sb3(a) -> dict:
                 marks.append(mark(self.num_timesteps))
             return True
 
-    model.learn(total_timesteps=a.warmup + a.steps, callback=Mark())
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as logdir:  # SB3's logger makes a folder; not one left in /tmp per run
+        os.environ["SB3_LOGDIR"] = logdir
+        model.learn(total_timesteps=a.warmup + a.steps, callback=Mark())
     return {**timed_window(marks, a.warmup, a.steps), "peak_rss_mb": peak_rss_mb()}
 
 

@@ -43,7 +43,6 @@ from __future__ import annotations
 import array
 import contextlib
 import json
-import signal
 import threading
 import time
 
@@ -60,7 +59,7 @@ from std_msgs.msg import String
 
 from sim_bridge import topics
 from sim_bridge.pump import Pump
-from sim_bridge.ros_env import ensure_local_discovery
+from sim_bridge.ros_env import ensure_local_discovery, stop_on_signals
 
 from .policy_swap import Candidate, SwapRejected, validate
 
@@ -240,11 +239,7 @@ def main(args: list[str] | None = None) -> int:
             print(f"qmlp policy-node: error: {e}", flush=True)
             return 2
 
-        def stop(signum, frame):
-            node.stop_requested = True
-
-        signal.signal(signal.SIGINT, stop)
-        signal.signal(signal.SIGTERM, stop)
+        stop_on_signals(node)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         services = threading.Thread(target=_spin_quietly, args=(executor,), name="policy-node-services",

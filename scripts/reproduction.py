@@ -162,6 +162,17 @@ def main() -> int:
                   "Each seed's `best.safetensors` is its best evaluation over all of its training so far,",
                   "which for a run longer than the budget (e.g. a seed trained to 300k) lies past the",
                   "budget; both actors' seeds are treated alike.", "", rob_md, ""]
+    lines += ["## Reproducing each row", "", "| row | at this budget | the paper's full protocol |", "|---|---|---|"]
+    for (env, algo) in sorted(budgets):
+        cfg = f"configs/repro-{env.split('-v')[0].lower()}-{algo}.yaml"
+        here = (f"`./qmlp sweep {cfg}`, then `.venv/bin/python scripts/reproduction.py --collect runs/repro`"
+                if (ROOT / cfg).is_file() else
+                f"`./qmlp train --env {env} --algo {algo} --actor qmlp --preset paper --seeds 0-2 --steps N "
+                f"--out \"runs/{env}-{algo}-qmlp-s{{seed}}\"` (and `--actor mlp`)")
+        lines.append(f"| {env} {algo.upper()} | {here} | `./qmlp sweep configs/paper-full.yaml` "
+                     f"(its {env} {algo.upper()} runs: 2 actors x 5 seeds x 1M steps) |")
+    lines += ["", "Every run's exact settings are its `results/runs/*/config.json`; `./qmlp train --preset paper "
+              "--env E --algo A --actor K --seed S --steps N` remakes one run alone.", ""]
     lines += ["## Status", "", "Runs still training when this was generated continue with `qmlp train --resume`; rerun",
               "`scripts/reproduction.py --collect runs/` to refresh. The full protocol is",
               "`qmlp sweep configs/paper-full.yaml` (120M steps; `--backend ray --address ADDR` on a cluster).", ""]

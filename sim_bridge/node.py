@@ -115,7 +115,6 @@ from __future__ import annotations
 
 import json
 import math
-import signal
 import time
 
 import numpy as np
@@ -139,7 +138,7 @@ from .joints import joint_reader
 from .params import FIELDS, BridgeConfig, EnvLimits, config_from_values, effective_latency, problems
 from .perturb import Bernoulli, Jitter, mujoco_model
 from .pump import Pump
-from .ros_env import ensure_local_discovery
+from .ros_env import ensure_local_discovery, stop_on_signals
 
 ROS_ARG_ERRORS = (_rclpy.RCLError, _rclpy.RCLInvalidROSArgsError, _rclpy.UnknownROSArgsError)
 NODE_NAME = "sim_bridge"
@@ -673,11 +672,7 @@ def main(env_id: str, max_episode_steps: int = 0, ros_args: list[str] | None = N
             raise BridgeError(f"cannot start ROS with arguments {' '.join(args[1:])!r}: {e}") from None
         node = BridgeNode(env_id, max_episode_steps)
 
-        def stop(signum, frame):
-            node.stop_requested = True
-
-        signal.signal(signal.SIGINT, stop)
-        signal.signal(signal.SIGTERM, stop)
+        stop_on_signals(node)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         try:

@@ -19,3 +19,19 @@ def child_env(domain_id: int | None = None, **extra: str) -> dict:
         env["ROS_DOMAIN_ID"] = str(domain_id)
     env.update(extra)
     return env
+
+
+def stop_on_signals(node) -> None:
+    """Make SIGINT and SIGTERM set `node.stop_requested`, for a node whose loop checks that flag.
+
+    Used with `rclpy.init(signal_handler_options=SignalHandlerOptions.NO)`: the loop stops
+    between two steps and can still publish its last status, where rclpy's own handlers would
+    shut the context down under it.
+    """
+    import signal
+
+    def stop(signum, frame):
+        node.stop_requested = True
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)

@@ -38,6 +38,17 @@ def test_paper_full_config_is_the_paper_protocol():
     assert "--eval-every" in p.args and "5000" in p.args
 
 
+@pytest.mark.parametrize("name, env, algo", [("repro-halfcheetah-td3.yaml", "HalfCheetah-v5", "td3"),
+                                             ("repro-hopper-sac.yaml", "Hopper-v5", "sac")])
+def test_reproduction_row_configs_match_the_runs_behind_reproduction_md(name, env, algo):
+    """REPRODUCTION.md names these as the commands of its rows: 2 actors x 3 seeds x 300k, paper preset."""
+    cfg = load_sweep_config(CONFIGS / name)
+    specs = run_specs(cfg)
+    assert {(s.env, s.algo) for s in specs} == {(env, algo)} and cfg.steps == 300_000
+    assert {s.seed for s in specs} == {0, 1, 2} and {s.actor for s in specs} == {"mlp", "qmlp"}
+    assert plan(cfg, "/nonexistent/sweep")[0].args[:3] == ["train", "--preset", "paper"]
+
+
 @pytest.mark.parametrize("bad, msg", [
     ({"envs": []}, "non-empty list"),
     ({"algos": ["ppo"]}, "expected td3 or sac"),
