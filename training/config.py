@@ -69,7 +69,7 @@ class TrainConfig:
     checkpoint_every: int = 25_000
     """write a resumable training state at the first episode end after every this many steps"""
     threads: int = 1
-    """torch intra-op threads (1 is fastest for these sizes on 2 cores)"""
+    """torch intra-op threads: 1 suits runs two at a time on 2 cores; 2 makes a lone run on an otherwise idle 2-core machine ~1.4x faster (benchmarks/README.md)"""
 
     def resolved(self) -> TrainConfig:
         """The config with algorithm-dependent defaults filled in."""

@@ -52,7 +52,8 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, skip: tuple[s
             continue
         tp = _base_type(hints[f.name])
         default = f.default if f.default is not dataclasses.MISSING else None
-        help_ = f"{docs.get(f.name, '')} (default: {default})"
+        doc = docs.get(f.name, "")
+        help_ = doc if default is None or "(default" in doc else f"{doc} (default: {default})"
         flag = "--" + f.name.replace("_", "-")
         if tp is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help_)
@@ -69,3 +70,13 @@ def dataclass_from_args(cls: type, args: argparse.Namespace, **overrides):
         if v is not None:
             values[f.name] = v
     return cls(**values)
+
+
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends "(default: X)" to an option's help unless the help already names its default or it has none."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "(default" in text or "default " in text or action.default in (None, argparse.SUPPRESS):
+            return text
+        return super()._get_help_string(action)

@@ -14,12 +14,13 @@ import os
 import sys
 
 from .common import print_json
+from .dataclass_args import DefaultsHelpFormatter
 from .errors import CLIError
 
 
 def register(sub) -> None:
     p = sub.add_parser("sim", help="closed-loop run: bridge + policy node + recorder", description=__doc__,
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=DefaultsHelpFormatter)
     p.add_argument("--env", default="HalfCheetah-v5", help="Gymnasium env id")
     p.add_argument("--policy", help="policy file (default: the shipped policy for --env)")
     p.add_argument("--episodes", type=int, default=3, help="episodes to run")

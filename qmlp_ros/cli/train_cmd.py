@@ -7,7 +7,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from .dataclass_args import add_dataclass_args, dataclass_from_args
+from .dataclass_args import DefaultsHelpFormatter, add_dataclass_args, dataclass_from_args
 from .errors import CLIError
 
 
@@ -15,7 +15,7 @@ def register(sub) -> None:
     from training.config import TrainConfig
 
     p = sub.add_parser("train", help="train an actor with TD3 or SAC", description=__doc__,
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=DefaultsHelpFormatter)
     p.add_argument("--out", help="run directory (default runs/<env>-<algo>-<actor>-s<seed>); with --seeds, "
                    "the parent of the seeds' run directories (default runs), or a pattern with {seed}")
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint "
