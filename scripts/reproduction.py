@@ -2,10 +2,13 @@
 
     .venv/bin/python scripts/reproduction.py [--budget STEPS] [--robustness-episodes N]
     .venv/bin/python scripts/reproduction.py --collect runs/     # first copy finished runs in
+    .venv/bin/python scripts/reproduction.py --collect-shipped   # and the shipped policies' runs
 
 `--collect DIR` copies each run's config.json, progress.csv and best.safetensors (no
 buffers, no checkpoints) from DIR into results/runs/, so that the tables can be rebuilt
-from git alone. The tables are `qmlp report` (Tables I-II) and `qmlp robustness` (III-IV)
+from git alone. `--collect-shipped` does the same for each shipped policy (policies/shipped/):
+its config is rebuilt from its .command (the `qmlp train` parser, as the run was started), with
+its progress.csv and the shipped file as the run's best actor. The tables are `qmlp report` (Tables I-II) and `qmlp robustness` (III-IV)
 over those runs, cut at a common `--budget` (default: the largest step every seed of a
 compared pair has reached), with the paper's own figures beside them and a verdict per row.
 """
@@ -50,6 +53,27 @@ def collect(src: Path) -> None:
             if (run / name).is_file():
                 shutil.copyfile(run / name, dest / name)
         print(f"collected {run.name}")
+
+
+def collect_shipped() -> None:
+    """results/runs/<run> for every policies/shipped/*.command, config rebuilt from the command."""
+    import dataclasses
+    import shlex
+
+    from qmlp_ros.cli.main import build_parser
+    from qmlp_ros.cli.train_cmd import resolve_config
+
+    parser = build_parser()
+    for cmd_file in sorted((ROOT / "policies" / "shipped").glob("*.command")):
+        argv = shlex.split(cmd_file.read_text())[1:]  # drop ./qmlp
+        args = parser.parse_args(argv)
+        cfg = resolve_config(args)
+        dest = RESULTS / Path(args.out).name
+        dest.mkdir(parents=True, exist_ok=True)
+        (dest / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+        shutil.copyfile(cmd_file.with_suffix(".progress.csv"), dest / "progress.csv")
+        shutil.copyfile(cmd_file.with_suffix(".safetensors"), dest / "best.safetensors")
+        print(f"collected {dest.name} (shipped {cmd_file.stem})")
 
 
 def group_budgets(runs) -> dict[tuple[str, str], int]:
@@ -103,6 +127,8 @@ def verdict(q: np.ndarray, m: np.ndarray, paper_says_q_better: bool = True) -> s
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--collect", metavar="DIR", help="copy run results from DIR into results/runs first")
+    ap.add_argument("--collect-shipped", action="store_true",
+                    help="copy the shipped policies' runs (policies/shipped/) into results/runs first")
     ap.add_argument("--budget", type=int, help="compare at this many env steps (default: per env and algorithm, "
                     "the last step all its runs reached)")
     ap.add_argument("--robustness-episodes", type=int, default=10)
@@ -110,6 +136,8 @@ def main() -> int:
     args = ap.parse_args()
     if args.collect:
         collect(Path(args.collect))
+    if args.collect_shipped:
+        collect_shipped()
     import tempfile
 
     all_runs = find_runs([RESULTS])
