@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .arch import ActorSpec
+from .atomic import atomic_write_bytes
 
 FORMAT = "qmlp-policy"
 FORMAT_VERSION = 1
@@ -144,12 +145,7 @@ def save_policy(path: str | os.PathLike, card: PolicyCard, state_dict) -> str:
     data = save(tensors, metadata=meta)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_bytes(path, data)
     return digest
 
 

@@ -21,13 +21,14 @@ reaches past what this buffer has saved (or loaded) before it writes its own.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import torch
 from torch import Tensor
+
+from policies.atomic import atomic_open
 
 
 class Batch(NamedTuple):
@@ -102,11 +103,8 @@ class ReplayBuffer:
             end = min(self.total, (start // self.capacity + 1) * self.capacity)  # no wrap inside a segment
             a, b = start % self.capacity, (end - 1) % self.capacity + 1
             tmp = folder / f".seg-{start:012d}-{end:012d}.tmp.npz"
-            with open(tmp, "wb") as f:
+            with atomic_open(folder / f"seg-{start:012d}-{end:012d}.npz", tmp) as f:
                 np.savez(f, **{name: v[k, a:b] for name, v in self.np.items()})
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, folder / f"seg-{start:012d}-{end:012d}.npz")
             start = end
         self.saved[k] = self.total
         for seg in folder.glob("seg-*.npz"):

@@ -11,32 +11,20 @@ previous checkpoint intact.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import torch
 
-
-def _fsync_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+from policies.atomic import atomic_open, atomic_write_bytes
 
 
 def save_checkpoint(run_dir: Path, state: dict, step: int) -> Path:
     ck = run_dir / "checkpoint"
     ck.mkdir(parents=True, exist_ok=True)
     path = ck / f"state-{step:012d}.pt"
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
+    with atomic_open(path) as f:
         torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_write(ck / "latest.json", json.dumps({"state": path.name, "step": step}).encode())
+    atomic_write_bytes(ck / "latest.json", json.dumps({"state": path.name, "step": step}).encode())
     for old in ck.glob("state-*.pt"):
         if old != path:
             old.unlink()

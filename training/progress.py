@@ -6,6 +6,8 @@ import csv
 import os
 from pathlib import Path
 
+from policies.atomic import atomic_write_bytes
+
 COLUMNS = ("step", "eval_mean_return", "eval_std_return", "eval_mean_length", "episodes", "updates",
            "wall_time_s", "steps_per_s")
 
@@ -20,9 +22,7 @@ class ProgressLog:
             self.rows = 0
         else:
             lines = path.read_text().splitlines(keepends=True)
-            tmp = path.with_name(f".{path.name}.tmp")
-            tmp.write_text("".join(lines[: 1 + keep_rows]))
-            os.replace(tmp, path)
+            atomic_write_bytes(path, "".join(lines[: 1 + keep_rows]).encode())
             self.rows = min(keep_rows, len(lines) - 1)
 
     def write(self, row: dict) -> None:
