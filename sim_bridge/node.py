@@ -266,9 +266,9 @@ class BridgeNode(Node):
 
     # --- parameters ------------------------------------------------------------------------
     def _declare_config(self) -> BridgeConfig:
-        from .params import field_docs
+        from policies.field_docs import field_docs
 
-        docs = field_docs()
+        docs = field_docs(BridgeConfig)
         safe_default = [float(x) for x in self.core.safe_action]
         values = {}
         for name, f in FIELDS.items():

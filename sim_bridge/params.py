@@ -8,9 +8,7 @@ Numbers are accepted as int or float (`-p rate_factor:=1` works).
 
 from __future__ import annotations
 
-import ast
 import dataclasses
-import inspect
 import math
 from dataclasses import dataclass
 
@@ -80,17 +78,6 @@ class BridgeConfig:
 
 
 FIELDS = {f.name: f for f in dataclasses.fields(BridgeConfig)}
-
-
-def field_docs() -> dict[str, str]:
-    """The docstring under each BridgeConfig field, one line each (the parameters' descriptions)."""
-    body = ast.parse(inspect.getsource(BridgeConfig)).body[0].body
-    docs = {}
-    for node, nxt in zip(body, body[1:], strict=False):
-        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(nxt, ast.Expr)
-                and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
-            docs[node.target.id] = " ".join(nxt.value.value.split())
-    return docs
 
 
 @dataclass(frozen=True)

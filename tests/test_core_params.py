@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.params import FIELDS, BridgeConfig, EnvLimits, config_from_values, field_docs, problems
+from policies.field_docs import field_docs
+from sim_bridge.params import FIELDS, BridgeConfig, EnvLimits, config_from_values, problems
 
 ENV = EnvLimits(act_dim=2, low=(-1.0, -1.0), high=(1.0, 1.0), dt=0.05, mujoco=True)
 
@@ -57,7 +58,7 @@ def test_dynamics_refused_without_mujoco():
 
 
 def test_every_parameter_documented_in_the_node_manual():
-    docs = field_docs()
+    docs = field_docs(BridgeConfig)
     assert set(docs) == set(FIELDS)
     manual = (Path(__file__).parents[1] / "sim_bridge" / "node.py").read_text()
     for name in FIELDS:

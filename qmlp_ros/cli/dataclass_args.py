@@ -8,31 +8,11 @@ receives the frozen config.
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
-import inspect
-import textwrap
 import types
 import typing
 
-
-def field_docs(cls: type) -> dict[str, str]:
-    """Docstrings written under each field of a dataclass (and its bases)."""
-    docs: dict[str, str] = {}
-    for klass in reversed(cls.__mro__):
-        if klass is object or not dataclasses.is_dataclass(klass):
-            continue
-        try:
-            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
-        except (OSError, TypeError):
-            continue
-        body = tree.body[0].body
-        for node, nxt in zip(body, body[1:], strict=False):
-            is_field = isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
-            is_doc = isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)
-            if is_field and is_doc:
-                docs[node.target.id] = " ".join(nxt.value.value.split())
-    return docs
+from policies.field_docs import field_docs
 
 
 def _base_type(tp):

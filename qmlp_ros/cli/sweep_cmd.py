@@ -30,9 +30,8 @@ def config_keys_help() -> str:
     """The YAML keys, from SweepConfig's field docstrings (one definition of what each key means)."""
     import dataclasses
 
+    from policies.field_docs import field_docs
     from training.sweep import SweepConfig
-
-    from .dataclass_args import field_docs
 
     docs = field_docs(SweepConfig)
     lines = ["CONFIG keys (YAML):"]
