@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import functools
+import sys
 import warnings
 from dataclasses import dataclass
 
@@ -26,12 +28,35 @@ class EnvInfo:
     max_episode_steps: int | None
 
 
+@contextlib.contextmanager
+def _mujoco_warnings_without_settotalmass():
+    """MuJoCo >= 4 warns that the `settotalmass` compiler attribute of Gymnasium's own model files
+    (HalfCheetah, Hopper, Walker2d, ...) is deprecated, on every env made: nothing a user can act
+    on. While the block runs that one warning is dropped; any other MuJoCo warning is printed."""
+    try:
+        import mujoco
+    except ImportError:
+        yield
+        return
+    previous = mujoco.get_mju_user_warning()
+
+    def handler(msg: str) -> None:
+        if "settotalmass" not in msg:
+            print(f"MuJoCo WARNING: {msg}", file=sys.stderr)
+
+    mujoco.set_mju_user_warning(handler)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
 def make_env(env_id: str, **kwargs):
     """gymnasium.make(env_id) for an env with a 1-D Box observation and a bounded Box action."""
     import gymnasium as gym
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # mujoco's settotalmass deprecation and similar noise
+    with warnings.catch_warnings(), _mujoco_warnings_without_settotalmass():
+        warnings.simplefilter("ignore")  # Gymnasium's deprecation notices and similar noise
         try:
             env = gym.make(env_id, **kwargs)
         except gym.error.Error as e:

@@ -104,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
                     max_episode_steps=args.max_episode_steps, keep_going=args.keep_going)
     if not args.json:
         print(f"qmlp sim: {args.env}, {pol.card.spec.kind} {pol.card.spec.algo} policy {policy} "
-              f"(sha256 {pol.sha256[:12]}), {args.episodes} episodes, {args.mode}, seed {args.seed}", flush=True)
+              f"(sha256 {pol.sha256[:12]}), {args.episodes} episode{'s' if args.episodes != 1 else ''}, "
+              f"{args.mode}, seed {args.seed}", flush=True)
 
     def on_episode(e: dict) -> None:
         if not args.json:
@@ -124,7 +125,7 @@ def _summary(res) -> None:
 
     rets = [e.get("return") for e in res.episodes if e.get("return") is not None]
     if rets:
-        print(f"returns: mean {np.mean(rets):.2f}, std {np.std(rets):.2f} over {len(rets)} episodes")
+        print(f"returns: mean {np.mean(rets):.2f}, std {np.std(rets):.2f} over {len(rets)} episode{'s' if len(rets) != 1 else ''}")
     if res.steps_per_s:
         print(f"loop: {res.steps_per_s:,.0f} env steps/s")
     lat = res.policy_status.get("latency_ms")
