@@ -205,9 +205,12 @@ class SimRun:
     bridge first and recorder last, as `run_sim` does.
     """
 
-    def __init__(self, cfg: SimConfig, *, on_episode=None, meta: dict | None = None) -> None:
+    def __init__(self, cfg: SimConfig, *, on_episode=None, on_fault=None, meta: dict | None = None) -> None:
+        """`on_episode(event)` is called for each episode end; `on_fault(text)` the moment a part
+        dies while the run goes on (`keep_going`), so a user hears of it before the summary."""
         ensure_local_discovery()
         self.cfg = cfg
+        self.on_fault = on_fault
         self.meta = dict(meta or {}) | {
             "env": cfg.env, "seed": cfg.seed, "mode": cfg.mode, "episodes": cfg.episodes,
             "rate_factor": cfg.rate_factor, "watchdog_timeout": cfg.watchdog_timeout, "policy": cfg.policy,
@@ -313,6 +316,8 @@ class SimRun:
                     if self.cfg.keep_going:
                         self.faults.append(what + ("; the bridge's watchdog applies the safe action"
                                                    if name == "policy_node" else "; the run goes on"))
+                        if self.on_fault:
+                            self.on_fault(self.faults[-1])
                     else:
                         self.failures.append(what)
                 if self.failures:
@@ -364,6 +369,6 @@ class SimRun:
                          cfg.bag, failures, dict(self.logs), faults)
 
 
-def run_sim(cfg: SimConfig, *, on_episode=None, meta: dict | None = None) -> SimResult:
+def run_sim(cfg: SimConfig, *, on_episode=None, on_fault=None, meta: dict | None = None) -> SimResult:
     """Run the loop to completion (or Ctrl-C / timeout); never leaves a child running."""
-    return SimRun(cfg, on_episode=on_episode, meta=meta).wait()
+    return SimRun(cfg, on_episode=on_episode, on_fault=on_fault, meta=meta).wait()

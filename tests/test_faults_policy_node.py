@@ -178,6 +178,7 @@ def test_qmlp_sim_reports_a_dead_policy_node(ros_domain, tmp_path, keep_going):
     if keep_going:
         assert p.returncode == 0, printed + stderr
         assert "FAULT: policy_node exited early" in stderr and "FAILED" not in stderr
+        assert "FAULT (the run goes on): policy_node exited early" in stderr, "said when it happened, too"
         assert printed.count("  episode ") == 2 and steps == 400, "the bridge finished both episodes on the safe action"
         assert "watchdog" in printed and read_run_metadata(bag)["bridge_status"]["watchdog"] > 0
     else:

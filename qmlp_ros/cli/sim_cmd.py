@@ -112,7 +112,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"  episode {e.get('episode')}: return {e.get('return', float('nan')):9.2f}  "
                   f"length {e.get('length')}  (seed {e.get('seed')})", flush=True)
 
-    res = run_sim(cfg, on_episode=on_episode, meta={"policy_sha256": pol.sha256})
+    def on_fault(text: str) -> None:
+        print(f"FAULT (the run goes on): {text}", file=sys.stderr, flush=True)
+
+    res = run_sim(cfg, on_episode=on_episode, on_fault=on_fault, meta={"policy_sha256": pol.sha256})
     if args.json:
         print_json(res.to_dict())
     else:
@@ -138,6 +141,6 @@ def _summary(res) -> None:
     if res.bag:
         print(f"bag: {res.bag}  (qmlp bag info {res.bag})")
     for f in res.faults:
-        print(f"FAULT: {f}", file=sys.stderr)
+        print(f"FAULT: {f}", file=sys.stderr)  # once more in the summary: it may have scrolled away
     for f in res.failures:
         print(f"FAILED: {f}", file=sys.stderr)
