@@ -108,6 +108,8 @@ def part_commands(cfg: SimConfig, meta: dict) -> dict[str, list[str]]:
     out["policy_node"] = py + ["policy-node", "--policy", cfg.policy, "--env", cfg.env]
     if cfg.policy_dir:
         out["policy_node"] += ["--policy-dir", cfg.policy_dir]
+    if cfg.bag:  # the bridge cannot see whether the recorder hears the actions: the policy node waits for it
+        out["policy_node"] += ["--wait-for-action-subscribers", "2"]
     params = {"mode": cfg.mode, "seed": cfg.seed, "episodes": cfg.episodes, "rate_factor": float(cfg.rate_factor),
               "watchdog_timeout": float(cfg.watchdog_timeout), "wait_for_recorder": bool(cfg.bag),
               # the launcher's monitor (and the recorder) must hear the episode events of even a short run

@@ -18,6 +18,12 @@ Parameters
 | policy_dir | string, read-only | "" | if set, only files inside it (links resolved) may be loaded |
 | env | string, read-only | "" | env id to check dims against (default: the first policy's dims) |
 | log_throttle_s | double | 1.0 | at most one log line per this many seconds per kind of bad input |
+| wait_for_action_subscribers | int, read-only | 0 | at start, subscribe to /qmlp/observation only once /qmlp/action has this many matched subscribers |
+
+`wait_for_action_subscribers`: the bridge starts stepping once /qmlp/observation has its
+subscribers (wait_for_policy, wait_for_recorder), but it cannot see whether the recorder has
+matched the policy node's /qmlp/action. `qmlp sim` sets 2 when it records (the bridge and the
+recorder), so that the first action of a run is recorded too, however slow DDS discovery is.
 
 Threads: the control path (observation in, action out) runs on the main thread, which waits
 on the observation subscription alone (sim_bridge.pump.Pump: one wait set, the message taken
@@ -94,6 +100,10 @@ class PolicyNode(Node):
             type=ParameterType.PARAMETER_STRING, read_only=True, description="env id whose dims policies must fit"))
         self.declare_parameter("log_throttle_s", 1.0, ParameterDescriptor(
             type=ParameterType.PARAMETER_DOUBLE, description="seconds between repeated bad-input log lines"))
+        self.declare_parameter("wait_for_action_subscribers", 0, ParameterDescriptor(
+            type=ParameterType.PARAMETER_INTEGER, read_only=True,
+            description="at start, subscribe to the observations only once /qmlp/action has this many subscribers"))
+        self.wait_for_action_subscribers = int(self.get_parameter("wait_for_action_subscribers").value)
         self.policy_dir = self.get_parameter("policy_dir").value or None
         self.env_id = self.get_parameter("env").value or None
         self.throttle = float(self.get_parameter("log_throttle_s").value)
@@ -120,8 +130,8 @@ class PolicyNode(Node):
         self.action_pub = self.create_publisher(JointState, topics.ACTION, topics.qos("loop"))
         self.active_pub = self.create_publisher(String, topics.ACTIVE_POLICY, topics.qos("latched"))
         self.status_pub = self.create_publisher(String, topics.POLICY_STATUS, topics.qos("latched"))
-        self.obs_sub = self.create_subscription(JointState, topics.OBSERVATION, self.on_observation,
-                                                topics.qos("loop"), callback_group=control)
+        self._control_group = control
+        self.obs_sub = None if self.wait_for_action_subscribers > 0 else self._subscribe_observations()
         self.create_timer(1.0, self.publish_status)
         self.add_on_set_parameters_callback(self.on_set_parameters)
         self._action = JointState()
@@ -163,8 +173,30 @@ class PolicyNode(Node):
     stop_requested = False
     """set by SIGINT/SIGTERM (main's handlers): the control loop ends, the last status goes out"""
 
+    def _subscribe_observations(self):
+        return self.create_subscription(JointState, topics.OBSERVATION, self.on_observation,
+                                        topics.qos("loop"), callback_group=self._control_group)
+
+    def _wait_for_action_subscribers(self) -> bool:
+        """Block until /qmlp/action has `wait_for_action_subscribers` matched subscribers; False if stopped first."""
+        n, next_log = self.wait_for_action_subscribers, time.monotonic() + 5.0
+        while self.context.ok() and not self.stop_requested:
+            have = self.action_pub.get_subscription_count()
+            if have >= n:
+                return True
+            if time.monotonic() >= next_log:
+                self.get_logger().info(f"waiting for {n} subscribers of {topics.ACTION} (have {have}) "
+                                       "before taking observations")
+                next_log += 5.0
+            time.sleep(0.005)
+        return False
+
     def run_control(self) -> None:
         """The control thread: answer observations until SIGINT/SIGTERM or the context shuts down."""
+        if self.obs_sub is None:
+            if not self._wait_for_action_subscribers():
+                return
+            self.obs_sub = self._subscribe_observations()
         pump = Pump(self, [self.obs_sub])
         while self.context.ok() and not self.stop_requested:
             try:

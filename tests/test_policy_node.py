@@ -171,3 +171,33 @@ def test_bad_initial_policy_exits_with_reason(procs, tmp_path):
 def test_cli_help_lists_ros_commands():
     out = subprocess.run([sys.executable, "-m", "qmlp_ros", "--help"], capture_output=True, text=True, timeout=60)
     assert "policy-node" in out.stdout and "swap" in out.stdout
+
+
+@pytest.mark.timeout(90)
+def test_waits_for_its_action_subscribers_before_taking_observations(procs, peer, tmp_path):
+    """--wait-for-action-subscribers 2: no observation subscription until /qmlp/action has 2 subscribers
+    (qmlp sim's bridge and recorder), so the bridge, which waits for that subscription, starts only then."""
+    node = start_node(procs, write_policy(tmp_path / "p.safetensors"), "--wait-for-action-subscribers", "2")
+    peer.wait(lambda: peer.active, 30, "the policy node's latched active policy")
+    peer.spin(1.0)
+    assert node.alive(), node.output()
+    assert peer.pub.get_subscription_count() == 0, "one action subscriber (the peer) is not enough"
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    second = rclpy.create_node("second_action_subscriber", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(second)
+    try:
+        got = []
+        second.create_subscription(JointState, topics.ACTION, got.append, topics.qos("loop"))
+        peer.wait(lambda: peer.pub.get_subscription_count() > 0, 30, "the observation subscription")
+        x = np.random.default_rng(1).normal(size=17)
+        peer.answer(x)
+        deadline = time.monotonic() + 10
+        while not got and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        assert got, "the second subscriber heard the first action too"
+    finally:
+        ex.shutdown()
+        second.destroy_node()
+        rclpy.shutdown(context=ctx)

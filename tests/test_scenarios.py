@@ -102,8 +102,9 @@ def test_watchdog_shows_when_the_policy_node_dies(closed_loop, tmp_path):
     wd = [s for s in recs if s.flags & T.FLAG_WATCHDOG]
     before = [s for s in recs if s.log_ns < killed_ns]
     after = [s for s in recs if s.log_ns > killed_ns + 500_000_000]  # past any action still in flight
-    # a loaded machine may miss the odd 50 ms deadline while the policy lives; after its death, every step
-    assert len(before) >= steps and sum(bool(s.flags & T.FLAG_WATCHDOG) for s in before) <= len(before) // 10
+    # a loaded machine may miss the odd 50 ms deadline while the policy lives; after its death, every step.
+    # (The first episode's last steps may reach the recorder just after the launcher heard the episode end.)
+    assert len(before) >= steps - 5 and sum(bool(s.flags & T.FLAG_WATCHDOG) for s in before) <= len(before) // 10
     assert len(after) > steps // 2 and all(s.flags & T.FLAG_WATCHDOG for s in after)
     assert all(s.action_stamp_ns is None and not any(s.action) for s in wd), "safe action (zeros), answering nothing"
     assert a.steps["watchdog"] == len(wd) == run.result.bridge_status["watchdog"]

@@ -16,6 +16,9 @@ def register(sub) -> None:
     p.add_argument("--policy", help="policy file (default: the shipped policy for --env, or HalfCheetah-v5's)")
     p.add_argument("--policy-dir", help="only allow policy files inside this directory")
     p.add_argument("--env", help="env id whose dims policies must fit")
+    p.add_argument("--wait-for-action-subscribers", type=int, metavar="N",
+                   help="at start, take observations only once /qmlp/action has N subscribers "
+                        "(qmlp sim: 2 when recording, the bridge and the recorder)")
     p.add_argument("ros_args", nargs=argparse.REMAINDER, help="--ros-args ... (standard ROS 2 arguments)")
     p.set_defaults(func=run_policy_node)
 
@@ -47,7 +50,8 @@ def run_policy_node(args: argparse.Namespace) -> int:
             policy = str(default_policy(args.env or DEFAULT_ENV))
         except FileNotFoundError as e:
             raise CLIError(str(e)) from None
-    params = {"policy": os.path.abspath(policy) if policy else None, "policy_dir": args.policy_dir, "env": args.env}
+    params = {"policy": os.path.abspath(policy) if policy else None, "policy_dir": args.policy_dir, "env": args.env,
+              "wait_for_action_subscribers": args.wait_for_action_subscribers}
     from qmlp_ros.policy_node import main
 
     return main(ros_argv(args.ros_args, params))
