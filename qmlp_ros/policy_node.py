@@ -3,7 +3,7 @@
 Topics
 | topic | type | QoS | direction | rate |
 |---|---|---|---|---|
-| /qmlp/observation | sensor_msgs/JointState | loop (reliable, keep last 100) | in | every env step |
+| /qmlp/observation | sensor_msgs/JointState | loop (reliable, keep last 5000) | in | every env step |
 | /qmlp/action | sensor_msgs/JointState | loop | out | one per valid observation |
 | /qmlp/active_policy | std_msgs/String (JSON) | latched (transient local) | out | at start and every swap |
 | /qmlp/policy_status | std_msgs/String (JSON) | latched | out | 1 Hz and at exit |

@@ -64,10 +64,11 @@ class TopicSpec:
 
 
 QOS_DOC = {
-    "loop": "reliable, volatile, keep last 1000: the control loop. A reliable writer can resend only what it "
-            "still holds: 1000 samples ride out ~1 s of a descheduled reader at lockstep rates (100 lost "
-            "messages on a loaded 2-core machine at 1,000 steps/s; 1000 lost none at 3,000)",
-    "clock": "reliable, volatile, keep last 1000, as loop: it is recorded at the step rate (rclpy's time "
+    "loop": "reliable, volatile, keep last 5000: the control loop. A reliable writer can resend only what it "
+            "still holds: 5000 samples ride out 3-5 s of a descheduled reader at lockstep rates (on a 2-core "
+            "machine with two trainings running, depth 100 lost messages at 1,000 steps/s and depth 1000 "
+            "lost 250 in one 0.8 s stall of the recorder at 1,500 steps/s)",
+    "clock": "reliable, volatile, keep last 5000, as loop: it is recorded at the step rate (rclpy's time "
              "source subscribes best-effort, which matches a reliable writer)",
     "latched": "reliable, transient local, keep last 1: late joiners (the recorder) get the current value",
     "events": "reliable, transient local, keep last 100: episode boundaries, none lost to a late recorder",
@@ -95,7 +96,7 @@ def qos(kind: str):
     """The rclpy QoSProfile for a QOS key."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    depth = {"loop": 1000, "clock": 1000, "latched": 1, "events": 100}[kind]
+    depth = {"loop": 5000, "clock": 5000, "latched": 1, "events": 100}[kind]
     durability = DurabilityPolicy.TRANSIENT_LOCAL if kind in ("latched", "events") else DurabilityPolicy.VOLATILE
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
                       durability=durability)
