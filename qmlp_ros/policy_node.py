@@ -3,7 +3,7 @@
 Topics
 | topic | type | QoS | direction | rate |
 |---|---|---|---|---|
-| /qmlp/observation | sensor_msgs/JointState | loop (reliable, keep last 5000) | in | every env step |
+| /qmlp/observation | sensor_msgs/JointState | loop (reliable; this reader keeps last 1000) | in | every env step |
 | /qmlp/action | sensor_msgs/JointState | loop | out | one per valid observation |
 | /qmlp/active_policy | std_msgs/String (JSON) | latched (transient local) | out | at start and every swap |
 | /qmlp/policy_status | std_msgs/String (JSON) | latched | out | 1 Hz and at exit |
@@ -175,7 +175,7 @@ class PolicyNode(Node):
 
     def _subscribe_observations(self):
         return self.create_subscription(JointState, topics.OBSERVATION, self.on_observation,
-                                        topics.qos("loop"), callback_group=self._control_group)
+                                        topics.qos("loop", reader=True), callback_group=self._control_group)
 
     def _wait_for_action_subscribers(self) -> bool:
         """Block until /qmlp/action has `wait_for_action_subscribers` matched subscribers; False if stopped first."""

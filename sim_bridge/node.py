@@ -221,7 +221,7 @@ class BridgeNode(Node):
         self.pub_episode = self.create_publisher(String, T.EPISODE, T.qos("events"))
         self.pub_perturb = self.create_publisher(String, T.PERTURBATIONS, T.qos("latched"))
         self.pub_status = self.create_publisher(String, T.BRIDGE_STATUS, T.qos("latched"))
-        self.sub_action = self.create_subscription(JointState, T.ACTION, self._on_action, T.qos("loop"))
+        self.sub_action = self.create_subscription(JointState, T.ACTION, self._on_action, T.qos("loop", reader=True))
         self.create_service(Trigger, T.SRV_RESET, self._on_reset)
         self.create_service(SetBool, T.SRV_PAUSE, self._on_pause)
         self.create_service(Trigger, T.SRV_STEP, self._on_step_once)

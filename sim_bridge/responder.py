@@ -141,7 +141,7 @@ class Responder(Node):
                 raise TimeoutError(f"no publisher of {', '.join(missing)} after {timeout_s:g} s: is the bridge up?")
             self.pump(0.02)
         self.pub_action = self.create_publisher(JointState, T.ACTION, T.qos("loop"))
-        obs = self.create_subscription(JointState, T.OBSERVATION, self._on_obs, T.qos("loop"))
+        obs = self.create_subscription(JointState, T.OBSERVATION, self._on_obs, T.qos("loop", reader=True))
         self.pump_ = Pump(self, [obs, *self.watched])
 
     def pump(self, timeout_s: float = 0.05) -> int:

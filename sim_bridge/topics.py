@@ -67,7 +67,8 @@ QOS_DOC = {
     "loop": "reliable, volatile, keep last 5000: the control loop. A reliable writer can resend only what it "
             "still holds: 5000 samples ride out 3-5 s of a descheduled reader at lockstep rates (on a 2-core "
             "machine with two trainings running, depth 100 lost messages at 1,000 steps/s and depth 1000 "
-            "lost 250 in one 0.8 s stall of the recorder at 1,500 steps/s)",
+            "lost 250 in one 0.8 s stall of the recorder at 1,500 steps/s). The loop's own readers keep last 1000, so "
+            "that a foreign burst queues at most 1000 messages ahead of the loop's next one",
     "clock": "reliable, volatile, keep last 5000, as loop: it is recorded at the step rate (rclpy's time "
              "source subscribes best-effort, which matches a reliable writer)",
     "latched": "reliable, transient local, keep last 1: late joiners (the recorder) get the current value",
@@ -92,11 +93,18 @@ TOPICS = (
 )
 
 
-def qos(kind: str):
-    """The rclpy QoSProfile for a QOS key."""
+READER_DEPTH = 1000
+"""history of the loop's own readers (policy node, bridge) on loop and clock topics: a foreign burst
+queues at most this many messages ahead of the loop's next one (the recorder keeps its own, deeper)"""
+
+
+def qos(kind: str, reader: bool = False):
+    """The rclpy QoSProfile for a QOS key; `reader=True` for the loop's own subscriptions (READER_DEPTH)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     depth = {"loop": 5000, "clock": 5000, "latched": 1, "events": 100}[kind]
+    if reader and kind in ("loop", "clock"):
+        depth = READER_DEPTH
     durability = DurabilityPolicy.TRANSIENT_LOCAL if kind in ("latched", "events") else DurabilityPolicy.VOLATILE
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
                       durability=durability)

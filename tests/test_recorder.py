@@ -70,6 +70,17 @@ class Publisher:
         self.pubs[name].publish(data)
         self.sent[name] += 1
 
+    def wait_all_acked(self, timeout=15.0):
+        """Until the recorder's readers have acknowledged every sample our writers still hold.
+
+        On a loaded machine a sample lost in transport is repaired only after the writer's next
+        heartbeat: signalling the recorder before that tests DDS timing, not the recorder.
+        Samples the writers no longer hold (history overflow) stay missing, and count as lost."""
+        from rclpy.duration import Duration
+
+        for name, pub in self.pubs.items():
+            assert pub.wait_for_all_acked(Duration(seconds=timeout)), f"{name}: not acknowledged in {timeout} s"
+
     def close(self):
         self.node.destroy_node()
         self.ctx.try_shutdown()
@@ -161,7 +172,8 @@ def test_record_lockstep_rate_nothing_lost_sigint(procs, publisher, tmp_path):
     achieved = (len(sent_at) - 1) / (sent_at[-1] - sent_at[0])
     publisher.publish(T.ACTIVE_POLICY, string_msg({"path": "q.qmlp", "sha256": "cd" * 32, "since_step": 3000}))
     publisher.publish(T.EPISODE, string_msg({"event": "end", "episode": 0, "return": 1.0}))
-    time.sleep(0.5)
+    publisher.wait_all_acked()
+    time.sleep(0.2)  # delivered to the recorder's readers: let it take them
     rec.signal(signal.SIGINT)
     assert rec.wait(30) == 0, rec.output()
     sent = {k: v for k, v in publisher.sent.items() if v}
@@ -218,7 +230,8 @@ def test_sigterm_finishes_bag(procs, publisher, tmp_path):
     rec = start_recorder(procs, bag, "--topics", *LOOP)
     publisher.wait_matched()
     run_steps(publisher, 500, 1000.0)
-    time.sleep(0.3)
+    publisher.wait_all_acked()
+    time.sleep(0.2)
     rec.signal(signal.SIGTERM)
     assert rec.wait(30) == 0, rec.output()
     assert read_summary(bag).counts() == {n: 500 for n in LOOP} == md.load(bag).counts(), missing_steps(bag, steps=500)
