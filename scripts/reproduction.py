@@ -65,8 +65,13 @@ def collect_shipped() -> None:
 
     parser = build_parser()
     for cmd_file in sorted((ROOT / "policies" / "shipped").glob("*.command")):
-        argv = shlex.split(cmd_file.read_text())[1:]  # drop ./qmlp
+        argv = shlex.split(cmd_file.read_text(), comments=True)[1:]  # drop ./qmlp
         args = parser.parse_args(argv)
+        if args.seeds:  # one seed of a seed-batched run: its seed is the shipped card's
+            from policies.policy_file import load_policy
+
+            args.seed = load_policy(cmd_file.with_suffix(".safetensors")).card.seed
+            args.out = args.out.replace("{seed}", str(args.seed))
         cfg = resolve_config(args)
         dest = RESULTS / Path(args.out).name
         dest.mkdir(parents=True, exist_ok=True)

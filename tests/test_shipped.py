@@ -34,3 +34,21 @@ def test_shipped_policy_return(path):
 
 def test_default_policy_for_sim():
     assert default_policy().stem == "HalfCheetah-v5-td3-qmlp"
+
+
+@pytest.mark.parametrize("path", shipped_policies(), ids=lambda p: p.stem)
+def test_shipped_command_is_the_one_that_made_it(path):
+    """The .command parses as `qmlp train` and names the card's env, algorithm, actor, seed and steps."""
+    import shlex
+
+    from qmlp_ros.cli.main import build_parser
+
+    argv = shlex.split(path.with_suffix(".command").read_text(), comments=True)
+    assert argv[:2] == ["./qmlp", "train"] and "--preset" in argv
+    args = build_parser().parse_args(argv[1:])
+    card = load_policy(path).card
+    assert (args.env, args.algo, args.actor) == (card.env_id, card.spec.algo, card.spec.kind)
+    from training.batched import parse_seeds
+
+    seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
+    assert card.seed in seeds and card.train_steps <= args.steps
