@@ -205,7 +205,10 @@ def main() -> int:
         lines.append(f"| {env} {algo.upper()} | {here} | `./qmlp sweep configs/paper-full.yaml` "
                      f"(its {env} {algo.upper()} runs: 2 actors x 5 seeds x 1M steps) |")
     lines += ["", "Every run's exact settings are its `results/runs/*/config.json`; `./qmlp train --preset paper "
-              "--env E --algo A --actor K --seed S --steps N` remakes one run alone.", ""]
+              "--env E --algo A --actor K --seed S --steps N` remakes one run alone. The runs here were",
+              "trained as run alone or seed-batched (`qmlp train --seeds 1-2`, `--seeds 0-2`; the shipped",
+              "policies' `.command` files say which): a batched seed follows the same distribution as the",
+              "seed run alone, not the same numbers (separate torch generators, one process).", ""]
     lines += ["## Status", "", "Runs still training when this was generated continue with `qmlp train --resume`; rerun",
               "`scripts/reproduction.py --collect runs/` to refresh. The full protocol is",
               "`qmlp sweep configs/paper-full.yaml` (120M steps; `--backend ray --address ADDR` on a cluster).", ""]
