@@ -43,6 +43,22 @@ PAPER = {
     ("Walker2d", "td3"): (4159.95, 3485.84, "565k", "910k", "19.34%", "37.91%"),
 }
 
+# The paper's Tables III and IV: TD3 only, Ant-v3, HalfCheetah-v3 and Humanoid-v3 at 1M steps,
+# the Q-MLP gain over the MLP averaged over those envs, at no noise and then each level.
+PAPER_ACTION_NOISE = ((0.0, 0.05, 0.1, 0.15, 0.2, 0.25), ("14.8%", "18.3%", "25.0%", "24.1%", "20.2%", "10.9%"))
+PAPER_OBS_NOISE = ((0.0, 0.01, 0.02, 0.03, 0.04, 0.05), ("14.8%", "13.7%", "16.3%", "18.7%", "17.6%", "15.0%"))
+
+
+def paper_noise_tables() -> list[str]:
+    """The paper's own Tables III and IV, as Markdown lines, to set beside ours."""
+    out = ["### The paper's Tables III and IV (for comparison)", "",
+           "TD3 only, Ant-v3, HalfCheetah-v3 and Humanoid-v3 at 1M steps (best checkpoint of each seed); the gain over",
+           "the MLP averaged over the three envs (our rows above: our envs and algorithms, our budget).", ""]
+    for title, (levels, gains) in (("action noise", PAPER_ACTION_NOISE), ("observation noise", PAPER_OBS_NOISE)):
+        out += [f"| paper, {title} | " + " | ".join("no noise" if x == 0 else f"{x:g}" for x in levels) + " |",
+                "|---|" + "---:|" * len(levels), "| **mean over 3 envs (TD3)** | " + " | ".join(gains) + " |", ""]
+    return out
+
 
 def collect(src: Path) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -194,7 +210,7 @@ def main() -> int:
         lines += ["## Tables III and IV (ours)", "",
                   "Each seed's `best.safetensors` is its best evaluation over all of its training so far,",
                   "which for a run longer than the budget (e.g. a seed trained to 300k) lies past the",
-                  "budget; both actors' seeds are treated alike.", "", rob_md, ""]
+                  "budget; both actors' seeds are treated alike.", "", rob_md, ""] + paper_noise_tables()
     lines += ["## Reproducing each row", "", "| row | at this budget | the paper's full protocol |", "|---|---|---|"]
     for (env, algo) in sorted(budgets):
         cfg = f"configs/repro-{env.split('-v')[0].lower()}-{algo}.yaml"
