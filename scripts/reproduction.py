@@ -60,6 +60,27 @@ def paper_noise_tables() -> list[str]:
     return out
 
 
+def noise_in_words(evals) -> list[str]:
+    """Per env and algorithm: the Q-MLP gain without noise, and its mean under each kind of noise."""
+    gains = {kind: {(r.algo, env): g for r in robustness.gain_rows(evals, kind) if r.actor == "qmlp"
+                    for env, g in r.per_env.items()} for kind in ("action", "obs")}
+    out = ["### Under noise, in words", "",
+           "The paper: the TD3 Q-MLP's 14.8% gain without noise grows to 19.7% (action noise) and",
+           "16.3% (observation noise) on average over the levels. Ours (mean of the gains over the noisy levels):", ""]
+    for (algo, env), g in sorted(gains["action"].items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        obs = gains["obs"].get((algo, env), [])
+        noisy = [x for x in g[1:] if x is not None]
+        noisy_obs = [x for x in obs[1:] if x is not None]
+        if g[0] is None or not noisy or not noisy_obs:
+            continue
+        a, o = sum(noisy) / len(noisy), sum(noisy_obs) / len(noisy_obs)
+        trend = ("grows" if min(a, o) > g[0] else "shrinks" if max(a, o) < g[0] else "moves both ways")
+        out.append(f"- {env} {algo.upper()}: {report.fmt_pct(g[0])} without noise; {report.fmt_pct(a)} under "
+                   f"action noise, {report.fmt_pct(o)} under observation noise (the gain {trend} with noise).")
+    out += ["", "With 3 seeds these gains carry the seed spread of the returns table above.", ""]
+    return out
+
+
 def collect(src: Path) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     for run in sorted(p for p in src.iterdir() if (p / "config.json").is_file()):
@@ -177,6 +198,7 @@ def main() -> int:
             rob_md = robustness.to_markdown(evals, args.robustness_episodes).replace("# Noise robustness\n", "")
             rob_md = rob_md.replace("\n## ", "\n### ")
             robustness.plot(evals, PLOTS)
+            noise_words = noise_in_words(evals)
     lines = [
         "# Reproduction: the paper's comparisons rerun with this code",
         "",
@@ -210,7 +232,7 @@ def main() -> int:
         lines += ["## Tables III and IV (ours)", "",
                   "Each seed's `best.safetensors` is its best evaluation over all of its training so far,",
                   "which for a run longer than the budget (e.g. a seed trained to 300k) lies past the",
-                  "budget; both actors' seeds are treated alike.", "", rob_md, ""] + paper_noise_tables()
+                  "budget; both actors' seeds are treated alike.", "", rob_md, ""] + paper_noise_tables() + noise_words
     lines += ["## Reproducing each row", "", "| row | at this budget | the paper's full protocol |", "|---|---|---|"]
     for (env, algo) in sorted(budgets):
         cfg = f"configs/repro-{env.split('-v')[0].lower()}-{algo}.yaml"
