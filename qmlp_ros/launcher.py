@@ -169,6 +169,9 @@ class Monitor:
 
         self._stop.set()
         self.thread.join(timeout=2)
+        # the executor first: left to the garbage collector, it destroys its guard condition after
+        # the context is gone ("Exception ignored in Executor.__del__ ... InvalidHandle" at exit)
+        self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
 

@@ -18,12 +18,12 @@ def swap(policy: str, node_name: str = "policy_node", timeout: float = 10.0, arg
     rclpy.init(args=argv, context=context)
     try:
         node = rclpy.create_node("qmlp_swap", context=context, start_parameter_services=False)
+        executor = rclpy.executors.SingleThreadedExecutor(context=context)
         try:
             client = AsyncParameterClient(node, node_name)
             if not client.wait_for_services(timeout_sec=timeout):
                 return False, f"no node {node_name!r} answering parameter services within {timeout:g} s"
             future = client.set_parameters([Parameter("policy", Parameter.Type.STRING, policy)])
-            executor = rclpy.executors.SingleThreadedExecutor(context=context)
             executor.add_node(node)
             executor.spin_until_future_complete(future, timeout_sec=timeout)
             if not future.done():
@@ -31,6 +31,7 @@ def swap(policy: str, node_name: str = "policy_node", timeout: float = 10.0, arg
             result = future.result().results[0]
             return bool(result.successful), (result.reason or policy)
         finally:
+            executor.shutdown(timeout_sec=1.0)  # before the context goes: see launcher.Monitor.close
             node.destroy_node()
     finally:
         rclpy.shutdown(context=context)
