@@ -192,7 +192,7 @@ def main() -> int:
         PLOTS.mkdir(parents=True, exist_ok=True)
         plots = report.plot_curves(rep.curves, PLOTS, k=8)
         tops = per_seed_tops(runs)
-        rob_md = ""
+        rob_md, noise_words = "", []
         if not args.no_robustness:
             evals = robustness.measure(runs, episodes=args.robustness_episodes)
             rob_md = robustness.to_markdown(evals, args.robustness_episodes).replace("# Noise robustness\n", "")

@@ -33,12 +33,11 @@ def main(run_dir: str, seeds: str | None = None) -> int:
     pol = load_policy(run / "best.safetensors")
     shutil.copyfile(run / "best.safetensors", dest / f"{name}.safetensors")
     shutil.copyfile(run / "progress.csv", dest / f"{name}.progress.csv")
+    flags = " ".join(f"--{k} {cfg[k]}" for k in PRESET_FLAGS if not (seeds and k == "seed"))
     if seeds:
-        flags = " ".join(f"--{k} {cfg[k]}" for k in PRESET_FLAGS if k != "seed")
         pattern = run.name.removesuffix(f"-s{cfg['seed']}") + "-s{seed}"
         cmd = f"./qmlp train {flags} --seeds {seeds} --preset paper --out \"runs/{pattern}\"   # seed {cfg['seed']}\n"
     else:
-        flags = " ".join(f"--{k.replace('_', '-')} {cfg[k]}" for k in PRESET_FLAGS)
         cmd = f"./qmlp train {flags} --preset paper --out runs/{run.name}\n"
     (dest / f"{name}.command").write_text(cmd)
     res = evaluate(pol.numpy_actor(), cfg["env"], episodes=10, seed=0)

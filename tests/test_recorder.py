@@ -31,10 +31,10 @@ def publisher_qos(kind: str):
     """The contract's QoS with at least PUBLISHER_DEPTH of history.
 
     A reliable KEEP_LAST writer can repair a lost sample only while it still holds it: with
-    the contract's depth 100, a recorder descheduled for ~0.1 s (2 cores, load 4-6) lost
-    60-4,000 of 15,000-45,000 messages at 1,000-3,000 steps/s; with depth 1,000, none in
-    the same runs. That bound is the publishers' (sim_bridge/topics.py), not the
-    recorder's; these tests check the recorder, so they publish as the contract should.
+    depth 100, a recorder descheduled for ~0.1 s (2 cores, load 4-6) lost 60-4,000 of
+    15,000-45,000 messages at 1,000-3,000 steps/s. The loop topics' contract depth (5000,
+    sim_bridge/topics.py) is above this floor now; the floor still deepens the latched and
+    event writers of these tests.
     """
     q = T.qos(kind)
     q.depth = max(q.depth, PUBLISHER_DEPTH)

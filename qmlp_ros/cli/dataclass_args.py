@@ -57,6 +57,6 @@ class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
-        if "(default" in text or "default " in text or action.default in (None, argparse.SUPPRESS):
+        if "(default" in text or action.default in (None, argparse.SUPPRESS):
             return text
         return super()._get_help_string(action)
