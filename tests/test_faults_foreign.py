@@ -7,6 +7,16 @@ Nothing may crash; every bad message is counted (policy_status bad_length/non_fi
 bridge_status rejected/stale); nothing non-finite reaches MuJoCo (the bag's applied
 actions) or the actor (the policy node answers only the bridge's observations); the loop's
 own steps keep coming during the bursts.
+
+The flood can overflow a DDS transport queue (a shared-memory port, a socket buffer) and take a
+sample of the loop's own with it. Fast DDS resends a lost reliable sample at the writer's next
+heartbeat, every 3 s by default (Fast DDS 2.14); in lockstep nothing else is in flight, so the loop
+waits that long. That happened once in CI at the 1 s watchdog this test used to run with: the
+watchdog's safe action stepped in (correct behaviour, but not what is under test here). The test
+therefore runs with WATCHDOG_S above one heartbeat period and bounds the longest wait of the loop
+by one heartbeat repair (STALL_S). A 50 ms heartbeat through a Fast DDS XML profile removed most
+such stalls here but made DDS discovery miss an endpoint in 12-22% of `qmlp sim` runs, so the
+project does not ship one (README, "DDS").
 """
 
 from __future__ import annotations
@@ -38,6 +48,12 @@ FOREIGN_SEC = 1_000_000
 HUGE = 10**6
 BURSTS, PER_BURST, PAUSE_S = 4, 100, 0.25
 """bounded: 4 bursts of 100 observations + 100 actions, back to back, 0.25 s apart (+ 3 huge each)"""
+HEARTBEAT_S = 3.0
+"""Fast DDS 2.14's default heartbeat period: when a lost reliable sample is resent at the latest"""
+WATCHDOG_S = HEARTBEAT_S + 2.0
+"""the bridge's watchdog_timeout here: above one lost-and-resent sample"""
+STALL_S = HEARTBEAT_S + 0.5
+"""the longest the loop's steps may pause during the bursts: one heartbeat repair (quiet: < 0.2 s)"""
 
 
 
@@ -108,7 +124,7 @@ def test_foreign_garbage_on_observation_and_action_is_counted_and_never_applied(
     from rclpy.duration import Duration
 
     loop = closed_loop.start(small_policy(tmp_path / "p.safetensors"), ENV, episodes=0, max_episode_steps=300,
-                             watchdog_timeout=1.0, check=False)
+                             watchdog_timeout=WATCHDOG_S, check=False)
     status = lambda: loop.sim.monitor.bridge_status or {}  # noqa: E731
     wait_for(lambda: status().get("steps", 0) >= 300, 60, what="the loop running")
     stranger = Stranger()
@@ -154,7 +170,11 @@ def test_foreign_garbage_on_observation_and_action_is_counted_and_never_applied(
     policy = json.loads(m.group(1))
     assert policy["bad_length"] == expect_obs["length"] and policy["non_finite"] == expect_obs["non_finite"], policy
     bridge = read_run_metadata(run.bag)["bridge_status"]  # the last one, published at exit
-    assert bridge["state"] == "stopped" and bridge["watchdog"] == 0, bridge
+    flag_at = T.STEP_FIELDS.index("flags")
+    wd_at = [round((x.log_time - t_start) / 1e9, 3) for x in iter_messages(run.bag, topics=[T.STEP])
+             if int(x.msg.position[flag_at]) & T.FLAG_WATCHDOG]
+    assert bridge["state"] == "stopped" and bridge["watchdog"] == 0, (
+        f"watchdog steps at {wd_at} s after the bursts began (they lasted {(t_end - t_start) / 1e9:.2f} s); {bridge}")
     assert bridge["rejected"] + bridge["stale"] == sent_act, (bridge, sent_act)
 
     # --- nothing non-finite reached MuJoCo or the actor ----------------------------------------
@@ -181,8 +201,9 @@ def test_foreign_garbage_on_observation_and_action_is_counted_and_never_applied(
     inside = np.sort(logs[(logs >= t_start) & (logs <= t_end)])
     during, before = inside.size, int(((logs >= t_start - span) & (logs < t_start)).sum())
     longest = float(np.diff(np.concatenate([[t_start], inside, [t_end]])).max()) / 1e9
-    # the stranger's bursts share two loaded cores with the loop: slower, but never stalled
-    assert during >= 0.1 * before and longest < 0.75, (f"{during} steps during the bursts, {before} in as long "
+    # the stranger's bursts share two loaded cores with the loop: slower, and never stalled beyond one
+    # heartbeat repair of a sample the flood made DDS lose
+    assert during >= 0.1 * before and longest < STALL_S, (f"{during} steps during the bursts, {before} in as long "
                                                       f"before; longest wait {longest:.3f} s")
     print(f"steps: {before} in the {span / 1e9:.2f} s before the bursts, {during} during (longest wait "
           f"{longest * 1e3:.0f} ms); bridge {bridge}; policy {policy}")
