@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sim_bridge.ros_env import child_env, ensure_local_discovery
+from sim_bridge.ros_env import PARENT_PID_VAR, child_env, ensure_local_discovery
 
 PERTURBATION_PARAMS = ("action_noise", "obs_noise", "obs_latency_steps", "action_latency_steps", "drop_prob",
                        "period_jitter", "mass_scale", "friction_scale", "gear_scale", "perturb_seed")
@@ -186,6 +186,14 @@ def exit_text(code: int | None) -> str:
     return f"status {code}"
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP while `SimRun.wait` runs; args[0] is the signal's name."""
+
+
+def _raise_terminated(signum, _frame) -> None:
+    raise Terminated(signal.Signals(signum).name)
+
+
 def _stop(p: subprocess.Popen, timeout: float) -> int:
     if p.poll() is None:
         os.kill(p.pid, signal.SIGINT)
@@ -256,7 +264,7 @@ class SimRun:
 
     def _spawn(self, name: str, mode: str) -> None:
         with open(self.logs[name], mode) as log:
-            self.procs[name] = subprocess.Popen(self.argv[name], env=child_env(PYTHONUNBUFFERED="1"), stdout=log,
+            self.procs[name] = subprocess.Popen(self.argv[name], env=child_env(PYTHONUNBUFFERED="1", **{PARENT_PID_VAR: str(os.getpid())}), stdout=log,
                                                 stderr=subprocess.STDOUT, start_new_session=True)
 
     def __enter__(self) -> SimRun:
@@ -309,7 +317,14 @@ class SimRun:
         return self.procs[name].pid
 
     def wait(self) -> SimResult:
-        """Wait for the bridge to finish its episodes (or Ctrl-C / timeout), stop the rest, summarise."""
+        """Wait for the bridge to finish its episodes (or Ctrl-C / timeout), stop the rest, summarise.
+
+        SIGTERM and SIGHUP (`timeout`, a closed terminal, a job scheduler) count as Ctrl-C while
+        this waits in the main thread: the parts are stopped in order and the bag is finished.
+        """
+        old_handlers = {}
+        if threading.current_thread() is threading.main_thread():
+            old_handlers = {s: signal.signal(s, _raise_terminated) for s in (signal.SIGTERM, signal.SIGHUP)}
         try:
             bridge = self.procs["bridge"]
             while bridge.poll() is None:
@@ -331,11 +346,17 @@ class SimRun:
                     self.failures.append(f"timed out after {self.cfg.timeout:g} s")
                     break
                 time.sleep(0.05)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as e:
             self._interrupted = True
-            self.failures.append("interrupted (Ctrl-C)")
+            self.failures.append(f"interrupted ({e.args[0] if isinstance(e, Terminated) else 'Ctrl-C'})")
         finally:
-            self.stop()
+            for sig in old_handlers:  # a second SIGTERM must not cut the orderly stop short
+                signal.signal(sig, signal.SIG_IGN)
+            try:
+                self.stop()
+            finally:
+                for sig, h in old_handlers.items():
+                    signal.signal(sig, h)
         return self.result()
 
     def stop(self) -> None:

@@ -65,7 +65,7 @@ from std_msgs.msg import String
 
 from sim_bridge import topics
 from sim_bridge.pump import Pump
-from sim_bridge.ros_env import ensure_local_discovery, stop_on_signals
+from sim_bridge.ros_env import ensure_local_discovery, exit_with_parent, stop_on_signals
 
 from .policy_swap import Candidate, SwapRejected, validate
 
@@ -272,6 +272,7 @@ def main(args: list[str] | None = None) -> int:
             return 2
 
         stop_on_signals(node)
+        exit_with_parent()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         services = threading.Thread(target=_spin_quietly, args=(executor,), name="policy-node-services",

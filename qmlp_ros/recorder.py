@@ -304,7 +304,7 @@ def record(cfg: RecordConfig, ros_args: list[str] | None = None, out=print) -> B
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from sim_bridge.ros_env import ensure_local_discovery
+    from sim_bridge.ros_env import ensure_local_discovery, exit_with_parent
 
     ensure_local_discovery()
     stop = {"signal": None}
@@ -313,6 +313,7 @@ def record(cfg: RecordConfig, ros_args: list[str] | None = None, out=print) -> B
         stop["signal"] = signum
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    exit_with_parent()
     run_meta: dict[str, Any] = dict(cfg.meta) | project_facts() | {
         "recorder_started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     bag = BagWriter(cfg.out, run_metadata=run_meta)

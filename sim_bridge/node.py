@@ -138,7 +138,7 @@ from .joints import joint_reader
 from .params import FIELDS, BridgeConfig, EnvLimits, config_from_values, effective_latency, problems
 from .perturb import Bernoulli, Jitter, mujoco_model
 from .pump import Pump
-from .ros_env import ensure_local_discovery, stop_on_signals
+from .ros_env import ensure_local_discovery, exit_with_parent, stop_on_signals
 
 ROS_ARG_ERRORS = (_rclpy.RCLError, _rclpy.RCLInvalidROSArgsError, _rclpy.UnknownROSArgsError)
 NODE_NAME = "sim_bridge"
@@ -673,6 +673,7 @@ def main(env_id: str, max_episode_steps: int = 0, ros_args: list[str] | None = N
         node = BridgeNode(env_id, max_episode_steps)
 
         stop_on_signals(node)
+        exit_with_parent()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         try:

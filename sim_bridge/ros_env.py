@@ -21,6 +21,36 @@ def child_env(domain_id: int | None = None, **extra: str) -> dict:
     return env
 
 
+PARENT_PID_VAR = "QMLP_PARENT_PID"
+"""set by `qmlp sim`'s launcher in each part's environment: the PID the part must not outlive"""
+PARENT_POLL_S = 0.5
+
+
+def exit_with_parent() -> None:
+    """Send this process SIGTERM once the process named by QMLP_PARENT_PID is no longer its parent.
+
+    A part started by `qmlp sim` (bridge, policy node, recorder) runs in a session of its own, so
+    nothing else stops it if the launcher dies without its cleanup (SIGKILL, a crash). SIGTERM
+    takes the part's usual orderly way out: the bridge and the policy node publish their last
+    status, the recorder finishes its bag. Polls os.getppid() every PARENT_POLL_S from a daemon
+    thread; does nothing when the variable is unset (a part started by hand).
+    """
+    import signal
+    import threading
+    import time
+
+    want = os.environ.get(PARENT_PID_VAR)
+    if not want:
+        return
+
+    def watch() -> None:
+        while os.getppid() == int(want):
+            time.sleep(PARENT_POLL_S)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def stop_on_signals(node) -> None:
     """Make SIGINT and SIGTERM set `node.stop_requested`, for a node whose loop checks that flag.
 
