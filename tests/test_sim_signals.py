@@ -61,59 +61,56 @@ class Sim:
                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
                                   env=os.environ | {"PYTHONUNBUFFERED": "1"}, start_new_session=True)
         self.lines: list[str] = []
+        self.parts: list[int] = []
         self.reader = threading.Thread(target=lambda: self.lines.extend(self.p.stdout), daemon=True)
         self.reader.start()
 
     def wait_running(self) -> list[int]:
         """Wait until two episodes have ended; the parts' PIDs."""
         wait_for(lambda: any("episode 1:" in ln for ln in self.lines), 90, what="two episodes")
-        parts = children_of(self.p.pid)
-        assert len(parts) == PARTS, parts
-        return parts
+        self.parts = children_of(self.p.pid)
+        assert len(self.parts) == PARTS, self.parts
+        return self.parts
 
     def output(self) -> str:
         self.reader.join(timeout=10)
         return "".join(self.lines)
 
+    def kill_all(self) -> None:
+        """SIGKILL, by PID, whatever of qmlp sim and its parts still runs."""
+        for pid in (self.p.pid, *self.parts):
+            if running(pid):
+                os.kill(pid, signal.SIGKILL)
+        self.p.wait(timeout=10)
 
-def kill_all(pids: list[int]) -> None:
-    for pid in pids:
-        if running(pid):
-            os.kill(pid, signal.SIGKILL)
+
+@pytest.fixture
+def sim(ros_domain, tmp_path):
+    s = Sim(tmp_path, tmp_path / "bag")
+    try:
+        yield s
+    finally:
+        s.kill_all()
 
 
 @pytest.mark.timeout(150)
-def test_sigterm_stops_every_part_and_finishes_the_bag(ros_domain, tmp_path):
-    bag = tmp_path / "bag"
-    sim = Sim(tmp_path, bag)
-    p, parts = sim.p, []
-    try:
-        parts = sim.wait_running()
-        os.kill(p.pid, signal.SIGTERM)
-        p.wait(timeout=60)
-        out = sim.output()
-        assert p.returncode == 1 and "FAILED: interrupted (SIGTERM)" in out, out
-        assert not [pid for pid in parts if running(pid)], "every part stopped by qmlp sim itself"
-    finally:
-        kill_all([p.pid, *parts])
-        p.wait(timeout=10)
-    summary = read_summary(bag)  # finished: summary and statistics present
+def test_sigterm_stops_every_part_and_finishes_the_bag(sim, tmp_path):
+    parts = sim.wait_running()
+    os.kill(sim.p.pid, signal.SIGTERM)
+    sim.p.wait(timeout=60)
+    out = sim.output()
+    assert sim.p.returncode == 1 and "FAILED: interrupted (SIGTERM)" in out, out
+    assert not [pid for pid in parts if running(pid)], "every part stopped by qmlp sim itself"
+    summary = read_summary(tmp_path / "bag")  # finished: summary and statistics present
     assert summary.counts()[T.STEP] >= 600
-    assert read_run_metadata(bag)["recorded_counts"][T.STEP] == summary.counts()[T.STEP]
+    assert read_run_metadata(tmp_path / "bag")["recorded_counts"][T.STEP] == summary.counts()[T.STEP]
 
 
 @pytest.mark.timeout(150)
-def test_parts_stop_themselves_when_qmlp_sim_is_killed(ros_domain, tmp_path):
-    bag = tmp_path / "bag"
-    sim = Sim(tmp_path, bag)
-    p, parts = sim.p, []
-    try:
-        parts = sim.wait_running()
-        os.kill(p.pid, signal.SIGKILL)
-        p.wait(timeout=10)
-        wait_for(lambda: not [pid for pid in parts if running(pid)], 30, what="the orphaned parts to stop")
-    finally:
-        kill_all([p.pid, *parts])
-        p.wait(timeout=10)
-    summary = read_summary(bag)  # the recorder took its SIGTERM way out: a finished bag
+def test_parts_stop_themselves_when_qmlp_sim_is_killed(sim, tmp_path):
+    parts = sim.wait_running()
+    os.kill(sim.p.pid, signal.SIGKILL)
+    sim.p.wait(timeout=10)
+    wait_for(lambda: not [pid for pid in parts if running(pid)], 30, what="the orphaned parts to stop")
+    summary = read_summary(tmp_path / "bag")  # the recorder took its SIGTERM way out: a finished bag
     assert summary.counts()[T.STEP] >= 600
