@@ -263,9 +263,10 @@ class SimRun:
         self._deadline = time.monotonic() + cfg.timeout
 
     def _spawn(self, name: str, mode: str) -> None:
+        env = child_env(PYTHONUNBUFFERED="1", **{PARENT_PID_VAR: str(os.getpid())})  # see exit_with_parent
         with open(self.logs[name], mode) as log:
-            self.procs[name] = subprocess.Popen(self.argv[name], env=child_env(PYTHONUNBUFFERED="1", **{PARENT_PID_VAR: str(os.getpid())}), stdout=log,
-                                                stderr=subprocess.STDOUT, start_new_session=True)
+            self.procs[name] = subprocess.Popen(self.argv[name], env=env, stdout=log, stderr=subprocess.STDOUT,
+                                                start_new_session=True)
 
     def __enter__(self) -> SimRun:
         return self
