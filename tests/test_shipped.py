@@ -8,7 +8,8 @@ from sim_bridge.envs import env_info
 from training.evaluate import evaluate
 
 # issue 8: deterministic 10-episode evaluation, seed 0
-MIN_RETURN = {"HalfCheetah-v5": 5000.0, "Hopper-v5": 1800.0}
+MIN_RETURN = {"HalfCheetah-v5": 5000.0, "Hopper-v5": 1800.0, "Walker2d-v5": 800.0}
+"""issue 8's targets; Walker2d (no target there): a floor under the shipped 1,028 / 1,946"""
 
 
 @pytest.mark.parametrize("path", shipped_policies(), ids=lambda p: p.stem)

@@ -1,0 +1,1 @@
+./qmlp train --env Walker2d-v5 --algo td3 --actor mlp --steps 300000 --seeds 0-2 --preset paper --out "runs/Walker2d-v5-td3-mlp-s{seed}"   # seed 0
