@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from training import report, robustness  # noqa: E402
+from training.metrics import mean_or_none  # noqa: E402
 from training.runs import find_runs, group_runs  # noqa: E402
 
 RESULTS = ROOT / "results" / "runs"
@@ -45,8 +46,9 @@ PAPER = {
 
 # The paper's Tables III and IV: TD3 only, Ant-v3, HalfCheetah-v3 and Humanoid-v3 at 1M steps,
 # the Q-MLP gain over the MLP averaged over those envs, at no noise and then each level.
-PAPER_ACTION_NOISE = ((0.0, 0.05, 0.1, 0.15, 0.2, 0.25), ("14.8%", "18.3%", "25.0%", "24.1%", "20.2%", "10.9%"))
-PAPER_OBS_NOISE = ((0.0, 0.01, 0.02, 0.03, 0.04, 0.05), ("14.8%", "13.7%", "16.3%", "18.7%", "17.6%", "15.0%"))
+# Levels: robustness.NOISE_LEVELS (no noise, then sim_bridge.noise's paper levels), the same as ours.
+PAPER_GAINS = {"action": ("14.8%", "18.3%", "25.0%", "24.1%", "20.2%", "10.9%"),
+               "obs": ("14.8%", "13.7%", "16.3%", "18.7%", "17.6%", "15.0%")}
 
 
 def paper_noise_tables() -> list[str]:
@@ -54,7 +56,8 @@ def paper_noise_tables() -> list[str]:
     out = ["### The paper's Tables III and IV (for comparison)", "",
            "TD3 only, Ant-v3, HalfCheetah-v3 and Humanoid-v3 at 1M steps (best checkpoint of each seed); the gain over",
            "the MLP averaged over the three envs (our rows above: our envs and algorithms, our budget).", ""]
-    for title, (levels, gains) in (("action noise", PAPER_ACTION_NOISE), ("observation noise", PAPER_OBS_NOISE)):
+    for title, kind in (("action noise", "action"), ("observation noise", "obs")):
+        levels, gains = robustness.NOISE_LEVELS[kind], PAPER_GAINS[kind]
         out += [f"| paper, {title} | " + " | ".join("no noise" if x == 0 else f"{x:g}" for x in levels) + " |",
                 "|---|" + "---:|" * len(levels), "| **mean over 3 envs (TD3)** | " + " | ".join(gains) + " |", ""]
     return out
@@ -68,12 +71,9 @@ def noise_in_words(evals) -> list[str]:
            "The paper: the TD3 Q-MLP's 14.8% gain without noise grows to 19.7% (action noise) and",
            "16.3% (observation noise) on average over the levels. Ours (mean of the gains over the noisy levels):", ""]
     for (algo, env), g in sorted(gains["action"].items(), key=lambda kv: (kv[0][1], kv[0][0])):
-        obs = gains["obs"].get((algo, env), [])
-        noisy = [x for x in g[1:] if x is not None]
-        noisy_obs = [x for x in obs[1:] if x is not None]
-        if g[0] is None or not noisy or not noisy_obs:
+        a, o = mean_or_none(g[1:]), mean_or_none(gains["obs"].get((algo, env), [])[1:])
+        if g[0] is None or a is None or o is None:
             continue
-        a, o = sum(noisy) / len(noisy), sum(noisy_obs) / len(noisy_obs)
         trend = ("grows" if min(a, o) > g[0] else "shrinks" if max(a, o) < g[0] else "moves both ways")
         out.append(f"- {env} {algo.upper()}: {report.fmt_pct(g[0])} without noise; {report.fmt_pct(a)} under "
                    f"action noise, {report.fmt_pct(o)} under observation noise (the gain {trend} with noise).")
