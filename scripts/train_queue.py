@@ -1,0 +1,146 @@
+"""Run a queue of long `qmlp train` jobs in the background: N at a time, low priority, resumable.
+
+    python scripts/train_queue.py run QUEUE --state DIR [--jobs 2] [--nice 19] [--qmlp ./qmlp]
+    python scripts/train_queue.py pause  --state DIR     # SIGSTOP every running job (benchmarks)
+    python scripts/train_queue.py resume --state DIR     # SIGCONT them
+    python scripts/train_queue.py status --state DIR
+
+QUEUE holds one job per line, `NAME: qmlp-train-flags` (blank lines and `#` comments skipped).
+Every job must give `--out`. A job whose run directory already holds a checkpoint is continued with
+`--resume` (and its `--seeds`), so killing the queue, or losing the machine, costs at most the
+steps since the last checkpoint; a job that finished is recorded in DIR/done and skipped. Each
+job's output goes to DIR/NAME.log. Jobs run in their own session, so pause/resume reach their
+whole process group and no other process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def parse_queue(path: Path) -> list[tuple[str, list[str]]]:
+    jobs = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        name, sep, flags = line.partition(":")
+        argv = shlex.split(flags)
+        if not sep or "--out" not in argv:
+            sys.exit(f"{path}:{n}: expected 'NAME: qmlp train flags ... --out DIR', got {line!r}")
+        jobs.append((name.strip(), argv))
+    return jobs
+
+
+def flag(argv: list[str], name: str) -> str | None:
+    return argv[argv.index(name) + 1] if name in argv else None
+
+
+def resumable(argv: list[str]) -> list[str] | None:
+    """The `--resume` form of a job if its run directory holds a checkpoint, else None."""
+    out = Path(flag(argv, "--out"))
+    if list(out.glob("checkpoint/latest.json")) or list(out.glob("*/checkpoint/latest.json")):
+        seeds = flag(argv, "--seeds")
+        return ["--resume", str(out)] + (["--seeds", seeds] if seeds else [])
+    return None
+
+
+def run(args: argparse.Namespace) -> int:
+    state = Path(args.state)
+    state.mkdir(parents=True, exist_ok=True)
+    done_file = state / "done"
+    done = set(done_file.read_text().split()) if done_file.exists() else set()
+    pending = [(n, a) for n, a in parse_queue(Path(args.queue)) if n not in done]
+    running: dict[str, subprocess.Popen] = {}
+    pids_file = state / "pids.json"
+
+    def write_pids():
+        pids_file.write_text(json.dumps({n: p.pid for n, p in running.items()}))
+
+    def stop(signum, _frame):
+        for p in running.values():
+            os.killpg(p.pid, signal.SIGCONT)
+            os.killpg(p.pid, signal.SIGINT)
+        for p in running.values():
+            p.wait(timeout=60)
+        pids_file.unlink(missing_ok=True)
+        sys.exit(128 + signum)
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    while pending or running:
+        while pending and len(running) < args.jobs:
+            name, argv = pending.pop(0)
+            cmd = [args.qmlp, "train"] + (resumable(argv) or argv)
+            log = open(state / f"{name}.log", "a")
+            log.write(f"\n== {time.strftime('%Y-%m-%d %H:%M:%S')} {shlex.join(cmd)}\n")
+            log.flush()
+            running[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                                             preexec_fn=lambda: os.nice(args.nice))
+            print(f"started {name} (pid {running[name].pid}): {shlex.join(cmd)}", flush=True)
+            write_pids()
+        time.sleep(5)
+        for name, p in list(running.items()):
+            if p.poll() is None:
+                continue
+            del running[name]
+            write_pids()
+            if p.returncode == 0:
+                with open(done_file, "a") as f:
+                    f.write(name + "\n")
+                print(f"done {name}", flush=True)
+            else:
+                print(f"FAILED {name} with status {p.returncode} (log {state / name}.log)", flush=True)
+    pids_file.unlink(missing_ok=True)
+    return 0
+
+
+def signal_jobs(args: argparse.Namespace, sig: signal.Signals) -> int:
+    pids_file = Path(args.state) / "pids.json"
+    pids = json.loads(pids_file.read_text()) if pids_file.exists() else {}
+    for name, pid in pids.items():
+        try:
+            os.killpg(pid, sig)
+            print(f"{sig.name} {name} (process group {pid})")
+        except ProcessLookupError:
+            pass
+    return 0
+
+
+def status(args: argparse.Namespace) -> int:
+    state = Path(args.state)
+    pids_file = state / "pids.json"
+    done = (state / "done").read_text().split() if (state / "done").exists() else []
+    print("done:", ", ".join(done) or "none")
+    print("running:", ", ".join(json.loads(pids_file.read_text())) if pids_file.exists() else "none")
+    return 0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("command", choices=("run", "pause", "resume", "status"))
+    ap.add_argument("queue", nargs="?")
+    ap.add_argument("--state", required=True, help="directory of the queue's logs, pids and done list")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--nice", type=int, default=19)
+    ap.add_argument("--qmlp", default=str(Path(__file__).resolve().parent.parent / "qmlp"))
+    args = ap.parse_args()
+    if args.command == "run":
+        if not args.queue:
+            ap.error("run needs a QUEUE file")
+        return run(args)
+    if args.command == "status":
+        return status(args)
+    return signal_jobs(args, signal.SIGSTOP if args.command == "pause" else signal.SIGCONT)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
