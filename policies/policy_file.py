@@ -23,8 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from qmlp_common.atomic import atomic_write_bytes
+
 from .arch import ActorSpec
-from .atomic import atomic_write_bytes
 
 FORMAT = "qmlp-policy"
 FORMAT_VERSION = 1

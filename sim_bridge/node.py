@@ -266,7 +266,7 @@ class BridgeNode(Node):
 
     # --- parameters ------------------------------------------------------------------------
     def _declare_config(self) -> BridgeConfig:
-        from policies.field_docs import field_docs
+        from qmlp_common.field_docs import field_docs
 
         docs = field_docs(BridgeConfig)
         safe_default = [float(x) for x in self.core.safe_action]

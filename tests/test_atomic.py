@@ -1,8 +1,8 @@
-"""policies.atomic: a failed write leaves the old file and no temp file; a good one replaces it whole."""
+"""qmlp_common.atomic: a failed write leaves the old file and no temp file; a good one replaces it whole."""
 
 import pytest
 
-from policies.atomic import atomic_open, atomic_write_bytes
+from qmlp_common.atomic import atomic_open, atomic_write_bytes
 
 
 def test_write_replaces_whole_file(tmp_path):

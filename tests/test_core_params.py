@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from policies.field_docs import field_docs
+from qmlp_common.field_docs import field_docs
 from sim_bridge.params import FIELDS, BridgeConfig, EnvLimits, config_from_values, problems
 
 ENV = EnvLimits(act_dim=2, low=(-1.0, -1.0), high=(1.0, 1.0), dt=0.05, mujoco=True)

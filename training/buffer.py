@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from policies.atomic import atomic_open
+from qmlp_common.atomic import atomic_open
 
 
 class Batch(NamedTuple):

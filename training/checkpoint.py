@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from policies.atomic import atomic_open, atomic_write_bytes
+from qmlp_common.atomic import atomic_open, atomic_write_bytes
 
 
 def save_checkpoint(run_dir: Path, state: dict, step: int) -> Path:

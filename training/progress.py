@@ -6,7 +6,7 @@ import csv
 import os
 from pathlib import Path
 
-from policies.atomic import atomic_write_bytes
+from qmlp_common.atomic import atomic_write_bytes
 
 COLUMNS = ("step", "eval_mean_return", "eval_std_return", "eval_mean_length", "episodes", "updates",
            "wall_time_s", "steps_per_s")

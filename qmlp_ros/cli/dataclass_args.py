@@ -12,7 +12,7 @@ import dataclasses
 import types
 import typing
 
-from policies.field_docs import field_docs
+from qmlp_common.field_docs import field_docs
 
 
 def _base_type(tp):

@@ -30,7 +30,7 @@ def config_keys_help() -> str:
     """The YAML keys, from SweepConfig's field docstrings (one definition of what each key means)."""
     import dataclasses
 
-    from policies.field_docs import field_docs
+    from qmlp_common.field_docs import field_docs
     from training.sweep import SweepConfig
 
     docs = field_docs(SweepConfig)
