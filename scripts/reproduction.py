@@ -224,7 +224,9 @@ def main() -> int:
         paper = f"{p[0]:,.0f} / {p[1]:,.0f}, {p[4]}" if p else "-"
         lines.append(f"| {c.env} | {c.algo.upper()} | {c.n_seeds} / {c.base_n_seeds} | {c.top:,.0f} | "
                      f"{c.base_top:,.0f} | {report.fmt_pct(c.improvement)} | {paper} | {verdict(q, m)} |")
-    lines += ["", "Verdict rule: the difference of the seed means of each seed's best evaluation, against the",
+    lines += ["", "Top = the mean over seeds of each seed's best evaluation return, the paper's Table I statistic",
+              "(its improvement likewise); the paper's figures beside them are its Table I.", "",
+              "Verdict rule: the difference of the seed means of each seed's best evaluation, against the",
               "larger of the two seed standard deviations; within it is \"no evidence either way\".", "",
               "## Tables I and II (ours)", "", "#" + ("## Table I" + report.to_markdown(rep).split("## Table I", 1)[1])
               .replace("\n## ", "\n### "), ""]

@@ -10,6 +10,7 @@ import pytest
 from training.metrics import (
     Curve,
     common_budget,
+    mean_of_seed_bests,
     relative_gain,
     sample_efficiency,
     seed_mean_curve,
@@ -135,7 +136,7 @@ def test_report_tables_known_answer(tmp_path):
     rep = build_report(find_runs([tmp_path]))
     by = {(r.algo, r.actor): r for r in rep.comparisons}
     td3, sac = by[("td3", "qmlp")], by[("sac", "qmlp")]
-    assert (td3.top, td3.top_step, td3.base_top) == (150.0, 50_000, 50.0)
+    assert (td3.top, td3.curve_top, td3.curve_top_step, td3.base_top) == (150.0, 150.0, 50_000, 50.0)
     assert td3.improvement == pytest.approx(2.0)
     assert (td3.target, td3.steps, td3.base_steps) == (50.0, 20_000, 50_000)  # 3x crosses 50 between 15k and 20k
     assert td3.efficiency == pytest.approx(1 - 20 / 50)
@@ -143,11 +144,43 @@ def test_report_tables_known_answer(tmp_path):
     assert (sac.target, sac.steps, sac.base_steps) == (40.0, 50_000, 40_000)
     assert sac.efficiency == pytest.approx(-(1 - 40 / 50))
     md = to_markdown(rep)
-    assert "| Hopper-v5 | TD3 | Q-MLP | 150.00 (50k) | 50.00 (50k) | 200.00% | 2 / 2 |" in md
+    assert "| Hopper-v5 | TD3 | Q-MLP | 150.00 | 50.00 | 200.00% | 2 / 2 | 150.00 (50k) | 50.00 (50k) | 200.00% |" in md
     assert "| Hopper-v5 | TD3 | Q-MLP | 50.00 | 20k | 50k | 60.00% |" in md
     assert "| Hopper-v5 | SAC | Q-MLP | 40.00 | 50k | 40k | -20.00% |" in md
     assert "**mean over 2 rows** | all | Q-MLP |" in md  # the average over both algorithms: (60 - 20) / 2
     assert "**20.00%**" in md
+
+
+def test_table_one_is_the_mean_of_each_seeds_best_not_the_max_of_the_seed_mean_curve(tmp_path):
+    """A hand-made case where the two statistics differ (the paper's Table I is the first).
+
+    Q-MLP seed 0 peaks at 100 at 10k and falls to 0; seed 1 is 0 until it peaks at 80 at 20k. Each
+    seed's best: 100 and 80, mean 90 (Table I). The seed-mean curve is 0, 50, 40, 0: its max is 50
+    at 10k. MLP seeds both 60 at 20k (flat elsewhere at 10): 60 either way. So Table I says Q-MLP
+    +50%, the curve max says -16.67%; Table II's target is min(50, 60) = 50, Q-MLP reaches it at
+    10k, the MLP at 20k: +50%.
+    """
+    steps = np.array([0, 10_000, 20_000, 30_000])
+    fake_run(tmp_path, "Hopper-v5", "td3", "qmlp", 0, steps, [0, 100, 0, 0])
+    fake_run(tmp_path, "Hopper-v5", "td3", "qmlp", 1, steps, [0, 0, 80, 0])
+    fake_run(tmp_path, "Hopper-v5", "td3", "mlp", 0, steps, [10, 10, 60, 10])
+    fake_run(tmp_path, "Hopper-v5", "td3", "mlp", 1, steps, [10, 10, 60, 10])
+    (row,) = build_report(find_runs([tmp_path])).comparisons
+    assert row.top == pytest.approx(90.0) and row.base_top == pytest.approx(60.0)
+    assert row.improvement == pytest.approx(0.5)
+    assert (row.curve_top, row.curve_top_step, row.base_curve_top) == (50.0, 10_000, 60.0)
+    assert row.curve_improvement == pytest.approx(50 / 60 - 1)
+    assert (row.target, row.steps, row.base_steps) == (50.0, 10_000, 20_000)
+    assert row.efficiency == pytest.approx(0.5)
+    md = to_markdown(build_report(find_runs([tmp_path])))
+    assert "mean over seeds of each seed's best evaluation" in md
+    assert "| Hopper-v5 | TD3 | Q-MLP | 90.00 | 60.00 | 50.00% | 2 / 2 | 50.00 (10k) | 60.00 (20k) | -16.67% |" in md
+
+
+def test_mean_of_seed_bests():
+    assert mean_of_seed_bests(np.array([[1.0, 5.0, 2.0], [4.0, 0.0, 3.0]])) == 4.5
+    with pytest.raises(ValueError, match="table"):
+        mean_of_seed_bests(np.array([1.0, 2.0]))
 
 
 def test_report_uneven_seeds_and_budgets(tmp_path):

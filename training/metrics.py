@@ -9,12 +9,20 @@ Definitions (paper section V and paper-facts.md), with the edge cases the paper 
 - **Smoothing** (plots; the paper: 8 points main figure, 12 ablations): a trailing moving
   average over k consecutive points; the first k-1 points average what exists so far, so the
   curve keeps its length and its steps.
-- **Top return** (Table I): the maximum of the seed-mean curve, at its first step.
+- **Top return** (Table I, the paper's statistic): the mean over seeds of each seed's best
+  evaluation return (`mean_of_seed_bests`). The authors' published progress.csv files give the
+  paper's Table I to two decimals with this statistic (Hopper TD3 Q-MLP 3437.87 / MLP 3384.06),
+  and not with the maximum of the seed-mean curve (3389.46 / 3333.54). Each seed's best is taken
+  over the evaluation steps every seed shares (the seed-mean curve's grid), cut at the budget.
+- **Top of the seed-mean curve** (`top_return`): the maximum of the seed-mean curve, at its first
+  step. Not Table I's statistic (an earlier fact sheet said it was); it is Table II's target and
+  a second, clearly named column of Table I.
 - **Top-return improvement**: (top_qmlp - top_mlp) / |top_mlp|; |.| keeps "higher is better"
   for negative returns. Undefined (None) when top_mlp is 0.
 - **Steps to reach** a target: the first evaluation step whose seed-mean return is >= target;
   None ("not reached") if no step is.
-- **Sample efficiency** (Table II): target = the weaker architecture's top return; each
+- **Sample efficiency** (Table II): target = the weaker architecture's seed-mean-curve top
+  (`top_return`, not its Table I value); each
   architecture's steps to reach it; improvement = 1 - steps_winner / steps_loser, signed
   positive when the first architecture (Q-MLP) is the faster one and negative when it is the
   slower one. Both reaching at the same step (0 included) is 0. None if either is not reached.
@@ -46,6 +54,7 @@ class SeedCurve(NamedTuple):
     std: np.ndarray  # (T,) population std over seeds (0 for one seed)
     n_seeds: int
     dropped: np.ndarray  # steps some but not all seeds evaluated, left out of the mean
+    per_seed: np.ndarray  # (n_seeds, T) each seed's return at `steps`
 
 
 class SampleEfficiency(NamedTuple):
@@ -78,7 +87,7 @@ def seed_mean_curve(curves: list[Curve]) -> SeedCurve:
                          "(the same --eval-every)")
     table = np.stack([np.asarray(c.returns, float)[_index_of(c.steps, common)] for c in curves])
     dropped = np.array(sorted(every - set(common.tolist())), dtype=common.dtype)
-    return SeedCurve(common, table.mean(0), table.std(0), len(curves), dropped)
+    return SeedCurve(common, table.mean(0), table.std(0), len(curves), dropped, table)
 
 
 def _index_of(steps: np.ndarray, wanted: np.ndarray) -> np.ndarray:
@@ -97,8 +106,16 @@ def smooth(values: np.ndarray, k: int) -> np.ndarray:
     return (c[i + 1] - c[lo]) / (i + 1 - lo)
 
 
+def mean_of_seed_bests(per_seed: np.ndarray) -> float:
+    """Table I's top return: the mean over seeds (rows) of each seed's best evaluation return."""
+    per_seed = np.asarray(per_seed, float)
+    if per_seed.ndim != 2 or per_seed.shape[1] == 0:
+        raise ValueError(f"mean_of_seed_bests needs a (seeds, evaluations) table, got shape {per_seed.shape}")
+    return float(per_seed.max(axis=1).mean())
+
+
 def top_return(steps: np.ndarray, mean: np.ndarray) -> tuple[float, int]:
-    """(max of the seed-mean curve, the first step where it is attained): Table I."""
+    """(max of the seed-mean curve, the first step where it is attained): Table II's target."""
     if len(mean) == 0:
         raise ValueError("top_return of an empty curve")
     i = int(np.argmax(mean))

@@ -1,6 +1,7 @@
 """`qmlp report`: the paper's Tables I (top return) and II (sample efficiency) and learning curves.
 
-Every actor kind of an (env, algo) is compared with the MLP baseline of the same (env, algo),
+Every actor kind of an (env, algo) is compared with the MLP baseline of the same (env, algo):
+Table I on the mean over seeds of each seed's best evaluation (the paper's statistic), Table II
 on the seed-mean curves (see training.metrics for every definition and edge case). Each
 comparison uses the steps both curves cover: if one ran longer, its later evaluations are
 left out of that comparison, so neither architecture gets more budget (a note says so).
@@ -16,6 +17,7 @@ import numpy as np
 from .metrics import (
     SeedCurve,
     common_budget,
+    mean_of_seed_bests,
     mean_or_none,
     relative_gain,
     sample_efficiency,
@@ -38,11 +40,17 @@ class Comparison:
     algo: str
     actor: str
     top: float
-    top_step: int
+    """Table I (the paper's statistic): mean over seeds of each seed's best evaluation"""
     base_top: float
-    base_top_step: int
     improvement: float | None
     """Table I: (top - base_top) / |base_top|"""
+    curve_top: float
+    """max of the seed-mean curve (Table II's target when this actor is the weaker)"""
+    curve_top_step: int
+    base_curve_top: float
+    base_curve_top_step: int
+    curve_improvement: float | None
+    """(curve_top - base_curve_top) / |base_curve_top|"""
     target: float
     steps: int | None
     base_steps: int | None
@@ -93,13 +101,21 @@ def compare(curves: dict[GroupKey, SeedCurve], table_smooth: int = 1) -> tuple[l
             if budget < max(c.steps[-1], base.steps[-1]):
                 notes.append(f"{env}/{algo}: {actor} vs {BASELINE} compared up to step {budget:,}, "
                              f"where the shorter of the two ends")
-            top, top_step = top_return(*a_curve)
-            btop, btop_step = top_return(*b_curve)
+            top, btop = _seed_bests(c, budget, table_smooth), _seed_bests(base, budget, table_smooth)
+            ctop, ctop_step = top_return(*a_curve)
+            cbtop, cbtop_step = top_return(*b_curve)
             se = sample_efficiency(a_curve, b_curve)
-            rows.append(Comparison(env, algo, actor, top, top_step, btop, btop_step, relative_gain(top, btop),
+            rows.append(Comparison(env, algo, actor, top, btop, relative_gain(top, btop),
+                                   ctop, ctop_step, cbtop, cbtop_step, relative_gain(ctop, cbtop),
                                    se.target, se.steps_a, se.steps_b, se.improvement, budget, c.n_seeds,
                                    base.n_seeds))
     return rows, notes
+
+
+def _seed_bests(c: SeedCurve, budget: int, k: int) -> float:
+    """Table I's statistic on the evaluations up to the budget (each seed's curve smoothed alike if k > 1)."""
+    table = np.stack([smooth(row, k) for row in c.per_seed])[:, np.asarray(c.steps) <= budget]
+    return mean_of_seed_bests(table)
 
 
 def build_report(runs: list[Run], *, table_smooth: int = 1) -> Report:
@@ -110,14 +126,17 @@ def build_report(runs: list[Run], *, table_smooth: int = 1) -> Report:
 
 # --- Markdown -----------------------------------------------------------------------------
 def table_one(rows: list[Comparison]) -> str:
-    """Table I: top return of the seed-mean curve, and the improvement over the MLP."""
-    out = ["| Environment | Algo | Actor | Top return (step) | MLP top return (step) | Improvement | Seeds |",
-           "|---|---|---|---:|---:|---:|---:|"]
+    """Table I: top return (mean over seeds of each seed's best), the improvement over the MLP, and beside
+    them, clearly apart, the maximum of the seed-mean curve (step) and its improvement."""
+    out = ["| Environment | Algo | Actor | Top return | MLP top return | Improvement | Seeds "
+           "| Seed-mean curve max (step) | MLP seed-mean curve max (step) | Improvement (curve max) |",
+           "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
-        out.append(f"| {r.env} | {r.algo.upper()} | {ACTOR_LABEL[r.actor]} | {r.top:.2f} ({fmt_steps(r.top_step)}) | "
-                   f"{r.base_top:.2f} ({fmt_steps(r.base_top_step)}) | {fmt_pct(r.improvement)} | "
-                   f"{r.n_seeds} / {r.base_n_seeds} |")
-    out += _average_rows(rows, lambda r: r.improvement, 2, 1)
+        out.append(f"| {r.env} | {r.algo.upper()} | {ACTOR_LABEL[r.actor]} | {r.top:.2f} | {r.base_top:.2f} | "
+                   f"{fmt_pct(r.improvement)} | {r.n_seeds} / {r.base_n_seeds} | "
+                   f"{r.curve_top:.2f} ({fmt_steps(r.curve_top_step)}) | "
+                   f"{r.base_curve_top:.2f} ({fmt_steps(r.base_curve_top_step)}) | {fmt_pct(r.curve_improvement)} |")
+    out += _average_rows(rows, lambda r: r.improvement, 2, 4)
     return "\n".join(out)
 
 
@@ -157,9 +176,12 @@ def to_markdown(rep: Report, *, table_smooth: int = 1) -> str:
     for (env, algo, actor), c in rep.curves.items():
         parts.append(f"| {env} | {algo.upper()} | {ACTOR_LABEL[actor]} | {c.n_seeds} | {len(c.steps)} | "
                      f"{int(c.steps[-1]):,} |")
-    parts += ["", f"## Table I: top return (max of the seed-mean curve; {sm})", ""]
+    parts += ["", f"## Table I: top return (the paper's statistic: mean over seeds of each seed's best evaluation; {sm})",
+              ""]
     parts.append(table_one(rep.comparisons) if rep.comparisons else "_no actor has MLP runs to compare with_")
-    parts += ["", "Improvement = (top - MLP top) / |MLP top|.", "",
+    parts += ["", "Top return = the mean over seeds of each seed's best evaluation return (the paper's Table I). "
+              "Improvement = (top - MLP top) / |MLP top|. The last three columns are the maximum of the seed-mean "
+              "curve (Table II's target), a different statistic, shown apart.", "",
               f"## Table II: sample efficiency (steps to reach the weaker top return; {sm})", ""]
     parts.append(table_two(rep.comparisons) if rep.comparisons else "_no actor has MLP runs to compare with_")
     parts += ["", "Improvement = 1 - steps_winner / steps_loser: positive when the actor reaches the target first, "
