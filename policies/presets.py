@@ -1,19 +1,28 @@
-"""The paper's actor settings per environment and algorithm (Table V).
+"""The paper's actor settings: its main study (Table V) and its ablation study.
+
+- `paper` (Table V): the Q-MLP's n_h and kappa per environment and algorithm, the settings
+  behind Tables I-IV. The paper ran only the MLP and the Q-MLP with them; the L-MLP and
+  LQ-MLP get the same values here (a like-for-like size), which the paper did not run.
+- `ablation` (section "Ablation Study"): the L-MLP, the LQ-MLP and the Q-MLP they are
+  compared with, n_h = 64 and kappa = 1.0 for every env ("For all experiments we choose
+  n_h = 64 and kappa = 1.0"), default init; the paper ran it with TD3 on Ant, HalfCheetah
+  and Hopper (`configs/ablation.yaml`).
 
 The paper ran the v3 MuJoCo envs; presets are keyed by the env's family name, so they apply
 to the v5 envs too (where Ant and Humanoid have other observation sizes: the formula for
-n_f, not the number, carries over). The MLP baseline is n_h = 256 everywhere.
+n_f, not the number, carries over). The MLP baseline is n_h = 256 everywhere, in both.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 
 @dataclass(frozen=True)
 class Preset:
     hidden: int
-    """n_h of the Q-MLP (and of the L-MLP / LQ-MLP ablations, which the paper ran alike)"""
+    """n_h of the Q-MLP (`paper_preset` gives the L-MLP and LQ-MLP this too; the paper's own runs of them used ABLATION)"""
     kappa: float
     init: str = "auto"
     """'zeros' for the Humanoid rows (the paper's asterisk), 'auto' elsewhere"""
@@ -63,8 +72,10 @@ def env_family(env_id: str) -> str:
 
 
 def paper_preset(env_id: str, algo: str, kind: str) -> tuple[int, float | None, str]:
-    """(hidden, kappa, init) the paper used for this env, algorithm and actor kind.
+    """(hidden, kappa, init) of Table V for this env, algorithm and actor kind.
 
+    The MLP and Q-MLP as the paper ran them; the L-MLP and LQ-MLP get the Q-MLP's values,
+    which the paper never ran (its L-MLP and LQ-MLP runs are `ablation_preset`'s).
     Raises ValueError naming the envs that have a preset when this one has none.
     """
     fam = env_family(env_id)
@@ -76,3 +87,27 @@ def paper_preset(env_id: str, algo: str, kind: str) -> tuple[int, float | None, 
     p = TABLE_V[(fam, algo)]
     init = p.init if kind in ("qmlp", "lqmlp") else "auto"
     return p.hidden, (p.kappa if kind in ("qmlp", "lqmlp") else None), init
+
+
+# The ablation study: one setting for every env and for each actor with a branch beside the MLP.
+ABLATION = Preset(64, 1.0)
+ABLATION_ENVS = ("Ant", "HalfCheetah", "Hopper")
+"""the envs of the paper's ablation figure (TD3 only); the preset itself is the same for any env"""
+
+
+def ablation_preset(env_id: str, algo: str, kind: str) -> tuple[int, float | None, str]:
+    """(hidden, kappa, init) of the paper's ablation study: n_h = 64, kappa = 1.0, default init.
+
+    The same for every env and algorithm (the paper ran TD3 only). The Q-MLP, L-MLP and LQ-MLP
+    take n_h = 64 (the L-MLP has no kappa); the MLP baseline keeps n_h = 256.
+    """
+    if kind == "mlp":
+        return MLP_HIDDEN, None, "auto"
+    return ABLATION.hidden, (ABLATION.kappa if kind in ("qmlp", "lqmlp") else None), ABLATION.init
+
+
+PRESETS: dict[str, Callable[[str, str, str], tuple[int, float | None, str]]] = {
+    "paper": paper_preset,
+    "ablation": ablation_preset,
+}
+"""`--preset NAME` -> (env_id, algo, kind) -> (hidden, kappa, init)"""

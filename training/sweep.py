@@ -50,7 +50,7 @@ class SweepConfig:
     steps: int = 1_000_000
     """environment steps per run"""
     preset: str | None = "paper"
-    """'paper': every run is `qmlp train --preset paper` (Table V actor settings); null: no preset"""
+    """'paper': every run is `qmlp train --preset paper` (Table V actor settings); 'ablation': `--preset ablation` (the paper's ablation study: n_h 64, kappa 1.0); null: no preset"""
     train: dict = field(default_factory=dict)
     """further `qmlp train` settings for every run, TrainConfig field -> value (e.g. eval_episodes: 10)"""
 
@@ -112,6 +112,7 @@ def sweep_config_from_dict(raw: dict, where: str = "sweep config") -> SweepConfi
 
 def check_sweep_config(cfg: SweepConfig, where: str = "sweep config") -> None:
     from policies.arch import ACTOR_KINDS, ALGOS
+    from policies.presets import PRESETS
     from training.config import TrainConfig
 
     for a in cfg.algos:
@@ -126,8 +127,8 @@ def check_sweep_config(cfg: SweepConfig, where: str = "sweep config") -> None:
         raise SweepConfigError(f"{where}: seeds repeat: {list(cfg.seeds)}")
     if not isinstance(cfg.steps, int) or cfg.steps < 1:
         raise SweepConfigError(f"{where}: steps must be an integer >= 1, got {cfg.steps!r}")
-    if cfg.preset not in (None, "paper"):
-        raise SweepConfigError(f"{where}: preset must be 'paper' or null, got {cfg.preset!r}")
+    if cfg.preset not in (None, *PRESETS):
+        raise SweepConfigError(f"{where}: preset must be {' or '.join(map(repr, PRESETS))} or null, got {cfg.preset!r}")
     if not isinstance(cfg.train, dict):
         raise SweepConfigError(f"{where}: train must be a mapping of qmlp train settings, got {cfg.train!r}")
     fields = {f.name for f in dataclasses.fields(TrainConfig)}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from policies.arch import ACTOR_KINDS, ActorSpec, parameter_counts
-from policies.presets import paper_preset
+from policies.presets import PRESETS
 
 from .common import env_dims, print_json
 from .errors import CLIError
@@ -23,7 +23,8 @@ def register(sub) -> None:
     k = p.add_mutually_exclusive_group()
     k.add_argument("--kappa", type=float, help="n_f = int(kappa^2/2 N(N+1)) (default 1.0)")
     k.add_argument("--n-f", type=int, help="quadratic features, given directly")
-    p.add_argument("--preset", choices=("paper",), help="take n_h and kappa from the paper's Table V (needs --env)")
+    p.add_argument("--preset", choices=tuple(PRESETS), help="take n_h and kappa from the paper's Table V (paper) "
+                   "or its ablation study (ablation: n_h 64, kappa 1.0, any env)")
     p.add_argument("--json", action="store_true", help="print a JSON object (keys n_f, parameters, parts, spec)")
     p.set_defaults(func=run)
 
@@ -37,10 +38,10 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError("give --env ENV_ID, or both --obs-dim and --act-dim")
     hidden, kappa = args.hidden, args.kappa
     if args.preset:
-        if not args.env:
+        if not args.env and args.preset == "paper":
             raise CLIError("--preset paper needs --env (the presets are per environment)")
         try:
-            p_hidden, p_kappa, _ = paper_preset(args.env, args.algo, args.actor)
+            p_hidden, p_kappa, _ = PRESETS[args.preset](args.env or "", args.algo, args.actor)
         except ValueError as e:
             raise CLIError(str(e)) from None
         hidden = hidden or p_hidden

@@ -12,6 +12,7 @@ from .errors import CLIError
 
 
 def register(sub) -> None:
+    from policies.presets import PRESETS
     from training.config import TrainConfig
 
     p = sub.add_parser("train", help="train an actor with TD3 or SAC", description=__doc__,
@@ -22,13 +23,14 @@ def register(sub) -> None:
                    "(its config.json is used; --steps may raise the budget); with --seeds, DIR is what --out was")
     p.add_argument("--seeds", metavar="LIST", help="train these seeds together in one process with stacked "
                    "networks, e.g. 0-4 or 0,2,7 (each seed's run directory as if run alone; replaces --seed)")
-    p.add_argument("--preset", choices=("paper",), help="fill --hidden/--kappa/--init from the paper's Table V")
+    p.add_argument("--preset", choices=tuple(PRESETS), help="fill --hidden/--kappa/--init: paper, the "
+                   "paper's Table V; ablation, its ablation study (n_h 64, kappa 1.0 for every env; MLP 256)")
     add_dataclass_args(p, TrainConfig)
     p.set_defaults(func=run)
 
 
 def resolve_config(args: argparse.Namespace):
-    from policies.presets import paper_preset
+    from policies.presets import PRESETS
     from training.config import TrainConfig
 
     base = {}
@@ -37,7 +39,7 @@ def resolve_config(args: argparse.Namespace):
         algo = args.algo or TrainConfig.algo
         actor = args.actor or TrainConfig.actor
         try:
-            hidden, kappa, init = paper_preset(env, algo, actor)
+            hidden, kappa, init = PRESETS[args.preset](env, algo, actor)
         except ValueError as e:
             raise CLIError(str(e)) from None
         base = {"hidden": hidden, "kappa": kappa, "init": init}
