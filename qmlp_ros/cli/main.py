@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "qmlp_ros.cli.sweep_cmd",
     "qmlp_ros.cli.arch_cmd",
     "qmlp_ros.cli.policy_cmd",
+    "qmlp_ros.cli.export_cmd",
     "qmlp_ros.cli.ros_cmd",
     "qmlp_ros.cli.bridge_cmd",
     "qmlp_ros.cli.record_cmd",
