@@ -2,9 +2,10 @@
 
 Layout: a safetensors file (8-byte little-endian header length, a JSON header, raw tensor
 bytes). The header's `__metadata__` holds `format` ("qmlp-policy"), `format_version`, `card`
-(JSON, see PolicyCard) and `weights_sha256`. Loading never executes code from the file:
-there is no pickle anywhere on this path, and a pickle or torch.save file is refused
-before anything in it is interpreted.
+(JSON, see PolicyCard) and `weights_sha256`. Version 2 cards may carry `layout` (the
+observation layout, policies.layout); version 1 files have none and still load. Loading
+never executes code from the file: there is no pickle anywhere on this path, and a pickle or
+torch.save file is refused before anything in it is interpreted.
 
 Every problem raises PolicyFileError, whose message is one line naming the file and the
 problem, and saying what to do where there is something to do.
@@ -28,7 +29,9 @@ from qmlp_common.atomic import atomic_write_bytes
 from .arch import ActorSpec
 
 FORMAT = "qmlp-policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READ_VERSIONS = ("1", "2")
+"""format versions load_policy reads; 1 is 2 without the card's `layout`"""
 MAX_FILE_BYTES = 256 * 2**20
 """Largest policy file we read (256 MiB; a Humanoid Q-MLP is ~1 MB). Bigger ones are refused
 before they are read, so a hostile multi-GB file cannot exhaust memory."""
@@ -62,6 +65,9 @@ class PolicyCard:
     versions: dict[str, str] = field(default_factory=dict)
     created: str = ""
     notes: str = ""
+    layout: dict | None = None
+    """observation layout (ObservationLayout.to_dict(): sources, clips, action joints and gears), or None:
+    files written before layouts, and envs without one; sim_bridge.layouts.policy_layout falls back to the env id"""
 
     @property
     def obs_dim(self) -> int:
@@ -206,9 +212,9 @@ def load_policy(
     if meta.get("format") != FORMAT:
         raise PolicyFileError(path, f"is a safetensors file but not a qmlp policy (format {meta.get('format')!r}, "
                               f"expected {FORMAT!r})")
-    if meta.get("format_version") != str(FORMAT_VERSION):
+    if meta.get("format_version") not in READ_VERSIONS:
         raise PolicyFileError(path, f"has policy format version {meta.get('format_version')}, this qmlp-ros reads "
-                              f"version {FORMAT_VERSION}; use a matching qmlp-ros version")
+                              f"versions {', '.join(READ_VERSIONS)}; use a matching qmlp-ros version")
     ends = [int(v["data_offsets"][1]) for k, v in header.items() if k != "__metadata__"]
     need = max(ends, default=0)
     have = len(data) - data_start
@@ -229,6 +235,7 @@ def load_policy(
     except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
         raise PolicyFileError(path, f"card is unreadable: {e}") from None
     _check_shapes(path, card, tensors)
+    _check_layout(path, card)
     if (obs_dim is not None and obs_dim != card.obs_dim) or (act_dim is not None and act_dim != card.act_dim):
         want = f"obs_dim {obs_dim}, act_dim {act_dim}" + (f" ({env_id})" if env_id else "")
         raise PolicyFileError(path, f"made for obs_dim {card.obs_dim}, act_dim {card.act_dim} ({card.env_id}); "
@@ -266,3 +273,17 @@ def _check_shapes(path: Path, card: PolicyCard, tensors: dict[str, np.ndarray]) 
     low, high = np.asarray(card.action_low, np.float32), np.asarray(card.action_high, np.float32)
     if not (np.allclose(tensors["action_scale"], (high - low) / 2) and np.allclose(tensors["action_offset"], (high + low) / 2)):
         raise PolicyFileError(path, "card's action bounds disagree with the weights' action scale; the card was edited")
+
+
+def _check_layout(path: Path, card: PolicyCard) -> None:
+    if card.layout is None:
+        return
+    from .layout import LayoutError, ObservationLayout
+
+    try:
+        lay = ObservationLayout.from_dict(card.layout)
+    except LayoutError as e:
+        raise PolicyFileError(path, f"card's observation layout is unreadable: {e}") from None
+    if (lay.obs_dim, lay.act_dim) != (card.obs_dim, card.act_dim):
+        raise PolicyFileError(path, f"card's observation layout has {lay.obs_dim} observation and {lay.act_dim} action "
+                              f"elements, the actor {card.obs_dim} and {card.act_dim}; the card was edited")
