@@ -2,18 +2,29 @@
 
 Pure functions (no ROS), so the rules are unit-testable and the node's parameter callback
 stays a thin shell: resolve the path (links included), enforce `policy_dir`, load and check
-the file (format, checksum, shapes: policies.policy_file), and check its dims against the
-dims the node runs with.
+the file (format, checksum, shapes: policies.policy_file, or policies.onnx_policy for an
+ONNX file), check its dims against the dims the node runs with, and build the actor of the
+node's backend:
+
+| backend       | a policy file (.safetensors)              | an ONNX file (`qmlp export --onnx`) |
+|---------------|-------------------------------------------|-------------------------------------|
+| `numpy`       | NumpyActor                                | rejected: needs backend onnxruntime |
+| `onnxruntime` | exported in memory, run by onnxruntime    | run by onnxruntime as it is         |
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from policies.numpy_actor import NumpyActor
+import numpy as np
+
+from policies.onnx_policy import is_onnx_file
 from policies.policy_file import Policy, PolicyFileError, load_policy
+
+BACKENDS = ("numpy", "onnxruntime")
 
 
 class SwapRejected(ValueError):
@@ -25,7 +36,8 @@ class Candidate:
     path: str
     """the resolved path"""
     policy: Policy
-    actor: NumpyActor
+    actor: Callable[[np.ndarray], np.ndarray]
+    """NumpyActor or OnnxActor, by the backend: float32 observation -> float32 action"""
 
 
 def resolve_inside(path: str, policy_dir: str | None) -> Path:
@@ -48,11 +60,32 @@ def resolve_inside(path: str, policy_dir: str | None) -> Path:
 
 
 def validate(path: str, policy_dir: str | None, obs_dim: int | None, act_dim: int | None,
-             env_id: str | None = None) -> Candidate:
+             env_id: str | None = None, backend: str = "numpy") -> Candidate:
     """Everything a swap checks, in order; raises SwapRejected with the reason."""
+    if backend not in BACKENDS:
+        raise SwapRejected(f"backend {backend!r} unknown; expected one of {', '.join(BACKENDS)}")
     real = resolve_inside(path, policy_dir)
+    onnx = is_onnx_file(real)
+    if onnx and backend != "onnxruntime":
+        raise SwapRejected(f"{path}: is an ONNX file and this node runs backend {backend}; start the node with "
+                           "backend onnxruntime to serve ONNX files, or pass the .safetensors policy file")
     try:
-        pol = load_policy(real, obs_dim=obs_dim, act_dim=act_dim, env_id=env_id)
+        if onnx:
+            from policies.onnx_policy import load_onnx_policy
+
+            pol = load_onnx_policy(real, obs_dim=obs_dim, act_dim=act_dim, env_id=env_id)
+        else:
+            pol = load_policy(real, obs_dim=obs_dim, act_dim=act_dim, env_id=env_id)
     except PolicyFileError as e:
         raise SwapRejected(str(e)) from None
-    return Candidate(str(real), pol, pol.numpy_actor())
+    return Candidate(str(real), pol, make_actor(pol, backend))
+
+
+def make_actor(pol: Policy, backend: str) -> Callable[[np.ndarray], np.ndarray]:
+    """The backend's actor of a loaded policy (an ONNX policy or a policy file, exported in memory)."""
+    if backend == "numpy":
+        return pol.numpy_actor()
+    from policies.onnx_policy import OnnxActor, OnnxPolicy, export_onnx
+
+    model = pol.model if isinstance(pol, OnnxPolicy) else export_onnx(pol).SerializeToString()
+    return OnnxActor(model, pol.card.obs_dim, pol.card.act_dim)

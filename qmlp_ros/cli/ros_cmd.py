@@ -1,13 +1,15 @@
 """`qmlp policy-node` and `qmlp swap`: the policy on ROS 2, and swapping it at runtime.
 
-Both accept standard ROS arguments after `--ros-args` (e.g. `-r __node:=my_policy`,
-`-p policy_dir:=/srv/policies`).
+Both accept standard ROS arguments after `--ros-args`, to the end of the line (e.g.
+`-r __node:=my_policy`, `-p policy_dir:=/srv/policies`).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+
+from .common import add_ros_args, ros_argv
 
 
 def register(sub) -> None:
@@ -19,24 +21,18 @@ def register(sub) -> None:
     p.add_argument("--wait-for-action-subscribers", type=int, metavar="N",
                    help="at start, take observations only once /qmlp/action has N subscribers "
                         "(qmlp sim: 2 when recording, the bridge and the recorder)")
-    p.add_argument("ros_args", nargs=argparse.REMAINDER, help="--ros-args ... (standard ROS 2 arguments)")
+    p.add_argument("--backend", choices=("numpy", "onnxruntime"),
+                   help="what computes the action (default numpy); onnxruntime also runs .onnx files from "
+                        "`qmlp export --onnx`")
+    add_ros_args(p)
     p.set_defaults(func=run_policy_node)
 
     s = sub.add_parser("swap", help="swap the policy of a running policy node", description=__doc__)
     s.add_argument("policy", help="the new policy file")
-    s.add_argument("--node", default="policy_node", help="the policy node's name (default policy_node)")
+    s.add_argument("--node", default="policy_node", help="the policy node's name")
     s.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the node")
-    s.add_argument("ros_args", nargs=argparse.REMAINDER, help="--ros-args ...")
+    add_ros_args(s)
     s.set_defaults(func=run_swap)
-
-
-def ros_argv(extra: list[str], params: dict[str, str]) -> list[str]:
-    """argv for rclpy.init: the user's --ros-args plus our flags as `-p name:=value`."""
-    argv = ["qmlp"] + list(extra)
-    given = {k: v for k, v in params.items() if v is not None}
-    if given:
-        argv += ["--ros-args"] + [x for k, v in given.items() for x in ("-p", f"{k}:={v}")]
-    return argv
 
 
 def run_policy_node(args: argparse.Namespace) -> int:
@@ -45,21 +41,32 @@ def run_policy_node(args: argparse.Namespace) -> int:
     from .errors import CLIError
 
     policy = args.policy
-    if policy is None and not any("policy:=" in a for a in args.ros_args):
+    if policy is None and not any("policy:=" in a for a in args.ros_args or []):
         try:
             policy = str(default_policy(args.env or DEFAULT_ENV))
         except FileNotFoundError as e:
             raise CLIError(str(e)) from None
     params = {"policy": os.path.abspath(policy) if policy else None, "policy_dir": args.policy_dir, "env": args.env,
-              "wait_for_action_subscribers": args.wait_for_action_subscribers}
+              "wait_for_action_subscribers": args.wait_for_action_subscribers, "backend": args.backend}
     from qmlp_ros.policy_node import main
+    from sim_bridge.ros_process import RosArgsError
 
-    return main(ros_argv(args.ros_args, params))
+    try:
+        return main(ros_argv("qmlp", args.ros_args, params))
+    except RosArgsError as e:
+        raise CLIError(str(e)) from None
 
 
 def run_swap(args: argparse.Namespace) -> int:
     from qmlp_ros.swap_client import swap
+    from sim_bridge.ros_process import ROS_ARG_ERRORS
 
-    ok, reason = swap(os.path.abspath(args.policy), args.node, args.timeout, ros_argv(args.ros_args, {}))
+    from .errors import CLIError
+
+    argv = ros_argv("qmlp", args.ros_args)
+    try:
+        ok, reason = swap(os.path.abspath(args.policy), args.node, args.timeout, argv)
+    except ROS_ARG_ERRORS as e:
+        raise CLIError(f"cannot start ROS with arguments {' '.join(argv[1:])!r}: {e}") from None
     print(("accepted: " if ok else "rejected: ") + reason)
     return 0 if ok else 1
