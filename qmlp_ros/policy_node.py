@@ -19,6 +19,12 @@ Parameters
 | env | string, read-only | "" | env id to check dims against (default: the first policy's dims) |
 | log_throttle_s | double | 1.0 | at most one log line per this many seconds per kind of bad input |
 | wait_for_action_subscribers | int, read-only | 0 | at start, subscribe to /qmlp/observation only once /qmlp/action has this many matched subscribers |
+| backend | string, read-only | numpy | what computes the action: `numpy` (NumpyActor) or `onnxruntime` (an ONNX file from `qmlp export --onnx`, or a policy file exported in memory) |
+
+`backend` is read-only: it is a deployment choice made at start, and a swap keeps it (under
+`onnxruntime` a swap may name an ONNX file or a policy file; under `numpy` an ONNX file is
+rejected with that reason). Everything else (topics, checks, swaps, counts, latency figures)
+is the same for both; /qmlp/active_policy names the backend.
 
 `wait_for_action_subscribers`: the bridge starts stepping once /qmlp/observation has its
 subscribers (wait_for_policy, wait_for_recorder), but it cannot see whether the recorder has
@@ -103,7 +109,11 @@ class PolicyNode(Node):
         self.declare_parameter("wait_for_action_subscribers", 0, ParameterDescriptor(
             type=ParameterType.PARAMETER_INTEGER, read_only=True,
             description="at start, subscribe to the observations only once /qmlp/action has this many subscribers"))
+        self.declare_parameter("backend", "numpy", ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING, read_only=True,
+            description="numpy or onnxruntime: what computes the action (fixed at start)"))
         self.wait_for_action_subscribers = int(self.get_parameter("wait_for_action_subscribers").value)
+        self.backend = self.get_parameter("backend").value
         self.policy_dir = self.get_parameter("policy_dir").value or None
         self.env_id = self.get_parameter("env").value or None
         self.throttle = float(self.get_parameter("log_throttle_s").value)
@@ -114,7 +124,7 @@ class PolicyNode(Node):
             info = env_info(self.env_id)
             self.obs_dim, self.act_dim = info.obs_dim, info.act_dim
         first = validate(self.get_parameter("policy").value, self.policy_dir, self.obs_dim, self.act_dim,
-                         self.env_id)  # SwapRejected ends the node before it serves anything
+                         self.env_id, self.backend)  # SwapRejected ends the node before it serves anything
         self.obs_dim, self.act_dim = first.policy.card.obs_dim, first.policy.card.act_dim
         self.active: Candidate = first
         self._pending: Candidate | None = None
@@ -138,7 +148,7 @@ class PolicyNode(Node):
         self._publish_active(since_stamp=None)
         card = first.policy.card
         self.get_logger().info(f"serving {first.path} ({card.spec.kind} {card.spec.algo}, {card.env_id}, "
-                               f"sha256 {first.policy.sha256[:12]})")
+                               f"sha256 {first.policy.sha256[:12]}, backend {self.backend})")
 
     # --- control path -----------------------------------------------------------------
     def on_observation(self, msg: JointState) -> None:
@@ -217,7 +227,7 @@ class PolicyNode(Node):
                 if p.type_ != p.Type.STRING:
                     return SetParametersResult(successful=False, reason=f"policy must be a string path, got {p.type_.name}")
                 try:
-                    cand = validate(p.value, self.policy_dir, self.obs_dim, self.act_dim, self.env_id)
+                    cand = validate(p.value, self.policy_dir, self.obs_dim, self.act_dim, self.env_id, self.backend)
                 except SwapRejected as e:
                     self.counts["rejected_swaps"] += 1
                     self.get_logger().warning(f"swap rejected: {e}")
@@ -234,7 +244,7 @@ class PolicyNode(Node):
         c = a.policy.card
         d = {"path": a.path, "sha256": a.policy.sha256, "env": c.env_id, "kind": c.spec.kind, "algo": c.spec.algo,
              "since_stamp_ns": None if since_stamp is None else topics.stamp_to_ns(since_stamp),
-             "since_observation": self.counts["observations"], "swaps": self.counts["swaps"]}
+             "since_observation": self.counts["observations"], "swaps": self.counts["swaps"], "backend": self.backend}
         self.active_pub.publish(String(data=json.dumps(d)))
 
     def status(self) -> dict:
