@@ -157,7 +157,9 @@ def save_policy(path: str | os.PathLike, card: PolicyCard, state_dict) -> str:
 
 
 def _read_header(path: Path, data: bytes) -> tuple[dict, int]:
-    if data[:1] == b"\x80" or data[:2] == b"PK":
+    # A safetensors header length may start with byte 0x80 (a length of 128 + 256 k): byte 8 opening
+    # the JSON header tells such a file from a pickle (protocol 2+: 0x80) or a zip ("PK").
+    if data[8:9] != b"{" and (data[:1] == b"\x80" or data[:2] == b"PK"):
         kind = "a pickle" if data[:1] == b"\x80" else "a zip (torch.save) archive"
         raise PolicyFileError(path, f"is {kind}, not a qmlp policy file; it was not unpickled (no code from it ran). "
                               "Export the weights with `qmlp` tooling (safetensors)")
