@@ -133,6 +133,19 @@ def test_pickle_payload_never_runs(tmp_path, writer):
     assert not marker.exists()
 
 
+def test_header_length_starting_with_0x80_is_no_pickle(tmp_path):
+    """A safetensors header of 128 + 256 k bytes makes the file's first byte 0x80, as a pickle's is: still loads."""
+    spec = ActorSpec.build("mlp", 17, 6, 32, algo="td3")
+    actor = make_actor(spec, -np.ones(6), np.ones(6), seed=0)
+    p = tmp_path / "p.safetensors"
+    for pad in range(256):
+        save_policy(p, PolicyCard("HalfCheetah-v5", spec, [-1.0] * 6, [1.0] * 6, notes="x" * pad), actor.state_dict())
+        if p.read_bytes()[:1] == b"\x80":
+            break
+    assert p.read_bytes()[:1] == b"\x80"
+    assert load_policy(p).card.notes == "x" * pad
+
+
 def test_policy_info_cli(tmp_path):
     p = tmp_path / "p.safetensors"
     make_file(p)
