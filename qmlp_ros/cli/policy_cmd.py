@@ -16,6 +16,8 @@ def register(sub) -> None:
     info = psub.add_parser("info", help="print a policy file's card")
     info.add_argument("file", help="a .safetensors policy file")
     info.add_argument("--json", action="store_true", help="print the card as JSON")
+    info.add_argument("--layout", action="store_true",
+                      help="also list the observation layout element by element (source, clip) and the action's joints")
     info.set_defaults(func=run_info)
 
 
@@ -31,6 +33,10 @@ def run_info(args: argparse.Namespace) -> int:
         d = json.loads(c.to_json())
         d["weights_sha256"] = pol.sha256
         d["path"] = pol.path
+        layout, where, problem = _layout(c)
+        d["layout"] = layout.to_dict() if layout else None
+        d["layout_source"] = where  # "card", "env id" (a file from before layouts) or None
+        d["layout_problem"] = problem
         print_json(d)
         return 0
     from policies.arch import total_parameters
@@ -53,6 +59,28 @@ def run_info(args: argparse.Namespace) -> int:
     ]
     if c.notes:
         rows.append(("notes", c.notes))
+    layout, where, problem = _layout(c)
+    rows.append(("layout", f"{layout.summary()} (from the {where})" if layout else f"none: {problem}"))
     for k, v in rows:
         print(f"{k:>13}: {v}")
+    if args.layout and layout:
+        print(f"\nobservation ({layout.obs_dim}):")
+        for i, t in enumerate(layout.observation):
+            print(f"  {i:>3}  {t.source}" + (f"  clip [{t.clip[0]:g}, {t.clip[1]:g}]" if t.clip else ""))
+        print(f"action ({layout.act_dim}, effort = action x gear):")
+        for i, a in enumerate(layout.action):
+            print(f"  {i:>3}  {a.joint}  gear {a.gear:g}")
     return 0
+
+
+def _layout(card):
+    """(layout, 'card' | 'env id', None) or (None, None, why there is none)."""
+    from policies.layout import LayoutError
+    from sim_bridge.envs import EnvError
+    from sim_bridge.layouts import policy_layout
+
+    try:
+        layout, where = policy_layout(card)
+    except (LayoutError, EnvError) as e:
+        return None, None, str(e)
+    return layout, where, None
