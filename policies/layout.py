@@ -271,6 +271,7 @@ _ODOM_SLOTS = {
     **{("twist.angular", k, "odom"): 16 + i for i, k in enumerate("xyz")},
 }
 _N_ODOM = 19
+_ODOM_PARTS = {"pose.position": 3, "pose.orientation": 4, "twist.linear": 3, "twist.angular": 3}  # OdomState's order
 
 
 # --- the builder -------------------------------------------------------------------------
@@ -372,26 +373,24 @@ class ObservationBuilder:
             raise ObservationInputError("no_odom", f"the {self.layout.env_id} policy has a free base "
                                         f"({self.layout.base_body}) and needs /odom (nav_msgs/Odometry); none came")
         block = self._src[self._odom_at:]
-        parts = (("pose.position", odom.position, 3), ("pose.orientation", odom.orientation_xyzw, 4),
-                 ("twist.linear", odom.linear, 3), ("twist.angular", odom.angular, 3))
         at = 0
-        for name, values, n in parts:
-            v = np.asarray(values, dtype=np.float64)
-            if v.shape != (n,):
-                raise ObservationInputError("length", f"odom.{name} has {v.size} values, expected {n}")
-            block[at: at + n] = v
+        for name, values in zip(_ODOM_PARTS, odom, strict=True):
+            n = _ODOM_PARTS[name]
+            if len(values) != n:
+                raise ObservationInputError("length", f"odom.{name} has {len(values)} values, expected {n}")
+            block[at: at + n] = values
             at += n
         if self._uses_orientation:
-            q = block[3:7]
-            norm = float(np.sqrt(q @ q))
+            x, y, z, w = (float(c) for c in odom.orientation_xyzw)
+            norm = math.sqrt(x * x + y * y + z * z + w * w)
             lo, hi = QUAT_NORM_RANGE
-            if np.all(np.isfinite(q)) and not lo <= norm <= hi:
+            if math.isfinite(norm) and not lo <= norm <= hi:
                 raise ObservationInputError(
-                    "bad_quaternion", f"odom.pose.orientation (x, y, z, w) = {tuple(float(c) for c in q)} has norm "
+                    "bad_quaternion", f"odom.pose.orientation (x, y, z, w) = ({x}, {y}, {z}, {w}) has norm "
                     f"{norm:.6g}; a unit quaternion is expected")
         if self._rotates:
-            if np.all(np.isfinite(block[3:7])):
-                r = quat_to_matrix(block[3:7])
+            if math.isfinite(norm):
+                r = quat_to_matrix((x, y, z, w))
                 if "twist.linear" in self._rotates:
                     block[13:16] = r @ block[7:10]
                 if "twist.angular" in self._rotates:
