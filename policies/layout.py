@@ -281,7 +281,8 @@ class ObservationBuilder:
     """Builds the policy's observation (float64, the env's order) from joint states and odometry.
 
     Joint-name lookups are cached for the last name list seen (a driver publishes the same
-    order every time), so a call is a few numpy gathers.
+    order every time), so a call is a few numpy gathers (~5 us planar, ~20 us with odometry on
+    this 2-core machine). It reuses one scratch array: one builder per thread.
     """
 
     def __init__(self, layout: ObservationLayout) -> None:
