@@ -176,7 +176,8 @@ def to_markdown(rep: Report, *, table_smooth: int = 1) -> str:
     for (env, algo, actor), c in rep.curves.items():
         parts.append(f"| {env} | {algo.upper()} | {ACTOR_LABEL[actor]} | {c.n_seeds} | {len(c.steps)} | "
                      f"{int(c.steps[-1]):,} |")
-    parts += ["", f"## Table I: top return (the paper's statistic: mean over seeds of each seed's best evaluation; {sm})",
+    sm1 = "unsmoothed evaluations" if table_smooth == 1 else f"each seed's curve smoothed over {table_smooth} points"
+    parts += ["", f"## Table I: top return (the paper's statistic: mean over seeds of each seed's best evaluation; {sm1})",
               ""]
     parts.append(table_one(rep.comparisons) if rep.comparisons else "_no actor has MLP runs to compare with_")
     parts += ["", "Top return = the mean over seeds of each seed's best evaluation return (the paper's Table I). "
