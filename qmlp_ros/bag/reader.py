@@ -1,4 +1,4 @@
-"""Reading bags back: ours and rosbag2's own (a bag directory or a single .mcap file).
+"""Reading bags back: ours and rosbag2's own (a bag directory, a single .mcap or .db3 file).
 
     summary = read_summary("bags/run1")          # topics, types, counts, times, records
     for m in iter_messages("bags/run1", topics=["/qmlp/step"]):
@@ -7,6 +7,11 @@
 
 A file without a summary (its recorder was killed) is reported with what to do: run
 `qmlp bag recover`; `scan_records()` reads such a file as far as it is intact.
+
+Storage: rosbag2's `mcap` (ours, and Jazzy's default) and `sqlite3` (Humble's default, `.db3`
+files; sqlite_storage.py), chosen by metadata.yaml's `storage_identifier` (by the files present
+where metadata.yaml does not say; a single file by its first bytes). Any other storage is an
+error that names it.
 """
 
 from __future__ import annotations
@@ -31,24 +36,47 @@ class BagError(Exception):
     """A bag could not be read: the message says why and what to do."""
 
 
-def mcap_files(bag: Path | str) -> list[Path]:
-    """The .mcap files of a bag: the file itself, or a directory's files (metadata.yaml order)."""
+STORAGES = {"mcap": ".mcap", "sqlite3": ".db3"}
+"""rosbag2 storage identifiers read here, and their files' suffix"""
+
+
+def bag_files(bag: Path | str) -> tuple[str, list[Path], md.BagMetadata | None]:
+    """(storage, files, metadata.yaml or None) of a bag: a file, or a directory's files in metadata.yaml order."""
+    from .sqlite_storage import is_sqlite_file
+
     p = Path(bag)
     if p.is_file():
-        return [p]
+        return ("sqlite3" if is_sqlite_file(p) else "mcap"), [p], None
     if not p.is_dir():
-        raise BagError(f"{p}: no such bag (expected a bag directory or a .mcap file)")
+        raise BagError(f"{p}: no such bag (expected a bag directory, a .mcap or a .db3 file)")
+    meta, storage, files = None, "", []
     if (p / md.FILENAME).is_file():
         try:
-            files = [p / f for f in md.load(p).to_dict()["relative_file_paths"]]
+            meta = md.load(p)
+            storage = meta.storage_identifier
+            files = [p / f for f in meta.to_dict()["relative_file_paths"]]
         except md.MetadataError:
-            files = []
-        files = [f if f.is_file() else p / f.name for f in files]
-        if files and all(f.is_file() for f in files):
-            return files
-    files = sorted(p.glob("*.mcap"))
+            meta = None
+    if storage and storage not in STORAGES:
+        raise BagError(f"{p}: storage {storage!r} (metadata.yaml storage_identifier) is not one qmlp reads; "
+                       f"it reads rosbag2's {' and '.join(STORAGES)} storage (convert the bag to one of them)")
+    if not storage:  # no (readable) metadata.yaml, or one that does not say: by the files present
+        storage = "sqlite3" if not any(p.glob("*.mcap")) and any(p.glob("*.db3")) else "mcap"
+    files = [f if f.is_file() else p / f.name for f in files]
+    if files and all(f.is_file() for f in files):
+        return storage, files, meta
+    files = sorted(p.glob(f"*{STORAGES[storage]}"))
     if not files:
-        raise BagError(f"{p}: a directory without .mcap files; expected a bag directory")
+        raise BagError(f"{p}: a directory without {STORAGES[storage]} files; expected a bag directory")
+    return storage, files, meta
+
+
+def mcap_files(bag: Path | str) -> list[Path]:
+    """The .mcap files of a bag: the file itself, or a directory's files (metadata.yaml order)."""
+    storage, files, _ = bag_files(bag)
+    if storage != "mcap":
+        raise BagError(f"{bag}: a {storage} bag; qmlp bag recover rebuilds MCAP files only (qmlp bag info, "
+                       f"analyze and compare read {storage} bags as they are)")
     return files
 
 
@@ -77,6 +105,8 @@ class BagSummary:
     metadata: dict[str, list[dict[str, str]]] = field(default_factory=dict)
     """metadata records by name, in file order"""
     channel_metadata_keys: set[str] = field(default_factory=set)
+    storage: str = "mcap"
+    """rosbag2 storage identifier: mcap or sqlite3"""
 
     @property
     def duration_s(self) -> float:
@@ -94,7 +124,8 @@ class BagSummary:
 
     def to_json(self) -> dict[str, Any]:
         return {
-            "path": str(self.path), "files": [str(f) for f in self.files], "profile": self.profile,
+            "path": str(self.path), "storage": self.storage, "files": [str(f) for f in self.files],
+            "profile": self.profile,
             "library": self.library, "message_count": self.message_count, "start_ns": self.start_ns,
             "end_ns": self.end_ns, "duration_s": self.duration_s, "chunk_count": self.chunk_count,
             "topics": [{"name": t.name, "type": t.type, "count": t.message_count, "rate_hz": self.rate_hz(t),
@@ -105,8 +136,12 @@ class BagSummary:
 
 
 def read_summary(bag: Path | str) -> BagSummary:
-    """Topics, types, counts and times of a bag, from the MCAP summary sections."""
-    files = mcap_files(bag)
+    """Topics, types, counts and times of a bag, from the MCAP summary sections (sqlite3: its tables)."""
+    storage, files, meta = bag_files(bag)
+    if storage == "sqlite3":
+        from . import sqlite_storage
+
+        return sqlite_storage.read_summary(Path(bag), files, meta)
     topics: dict[tuple[str, str], TopicSummary] = {}
     records: dict[str, list[dict[str, str]]] = {}
     keys: set[str] = set()
@@ -182,7 +217,13 @@ def iter_messages(bag: Path | str, topics: list[str] | None = None, decode: bool
     """Messages of a bag in log-time order per file, decoded with mcap_ros2 from the bag's own schemas."""
     from mcap_ros2.decoder import DecoderFactory
 
-    for f in mcap_files(bag):
+    storage, files, _ = bag_files(bag)
+    if storage == "sqlite3":
+        from . import sqlite_storage
+
+        yield from sqlite_storage.iter_messages(files, topics, decode)
+        return
+    for f in files:
         with open(f, "rb") as s:
             reader = make_reader(s, decoder_factories=[DecoderFactory()] if decode else [])
             if decode:
