@@ -5,7 +5,8 @@
   qmlp bag analyze BAG         returns, latencies, jitter, flags and swaps of a loop run
   qmlp bag compare A B         two runs side by side
 
-BAG is a bag directory (metadata.yaml + .mcap) or a single .mcap file.
+BAG is a bag directory (metadata.yaml + .mcap or .db3 files: rosbag2's mcap or sqlite3 storage)
+or a single .mcap or .db3 file. `recover` rebuilds MCAP files only.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ def register(sub) -> None:
     bsub = p.add_subparsers(dest="bag_command", metavar="SUBCOMMAND")
 
     i = bsub.add_parser("info", help="topics, types, counts, duration, rates")
-    i.add_argument("bag", help="bag directory or .mcap file")
+    i.add_argument("bag", help="bag directory, .mcap or .db3 file")
     i.add_argument("--json", action="store_true", help="print a JSON object")
     i.set_defaults(func=run_info)
 
@@ -34,7 +35,7 @@ def register(sub) -> None:
     r.set_defaults(func=run_recover)
 
     a = bsub.add_parser("analyze", help="per-episode returns, action stats, latency, jitter, flags, swaps")
-    a.add_argument("bag", help="bag directory or .mcap file")
+    a.add_argument("bag", help="bag directory, .mcap or .db3 file")
     a.add_argument("--json", action="store_true", help="print a JSON object")
     a.add_argument("--plot", metavar="DIR", help="write PNG plots into DIR")
     a.set_defaults(func=run_analyze)
@@ -63,7 +64,8 @@ def run_info(args: argparse.Namespace) -> int:
         print_json(s.to_json())
         return 0
     print(f"bag:       {s.path}")
-    print(f"files:     {', '.join(f.name for f in s.files)}  (profile {s.profile or '-'}, {s.library or '-'})")
+    print(f"files:     {', '.join(f.name for f in s.files)}  ({s.storage}; profile {s.profile or '-'}, "
+          f"{s.library or '-'})")
     print(f"duration:  {s.duration_s:.3f} s   messages: {s.message_count}   chunks: {s.chunk_count}")
     if s.message_count:
         import datetime as dt
