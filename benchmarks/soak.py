@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from qmlp_ros.launcher import SimConfig, SimRun
     from qmlp_ros.testing import leased_domain
-    from sim_bridge.ros_env import ensure_local_discovery
+    from sim_bridge.ros_process import ensure_local_discovery
 
     ensure_local_discovery()
     uptime = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()

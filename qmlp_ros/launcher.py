@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sim_bridge.ros_env import PARENT_PID_VAR, child_env, ensure_local_discovery
+from sim_bridge.ros_process import PARENT_PID_VAR, child_env, ensure_local_discovery
 
 PERTURBATION_PARAMS = ("action_noise", "obs_noise", "obs_latency_steps", "action_latency_steps", "drop_prob",
                        "period_jitter", "mass_scale", "friction_scale", "gear_scale", "perturb_seed")

@@ -32,7 +32,7 @@ matched the policy node's /qmlp/action. `qmlp sim` sets 2 when it records (the b
 recorder), so that the first action of a run is recorded too, however slow DDS discovery is.
 
 Threads: the control path (observation in, action out) runs on the main thread, which waits
-on the observation subscription alone (sim_bridge.pump.Pump: one wait set, the message taken
+on the observation subscription alone (sim_bridge.ros_process.Pump: one wait set, the message taken
 and handed to `on_observation`). Everything else (parameter services, so swap validation;
 the status timer) runs in a SingleThreadedExecutor on a second thread, which never sees the
 observation subscription (its callback group `ControlPath` is never executable by an
@@ -53,25 +53,21 @@ counted (policy_status) and logged at most once per log_throttle_s.
 from __future__ import annotations
 
 import array
-import contextlib
 import json
+import sys
 import threading
 import time
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.callback_groups import CallbackGroup
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from sim_bridge import topics
-from sim_bridge.pump import Pump
-from sim_bridge.ros_env import ensure_local_discovery, exit_with_parent, stop_on_signals
+from sim_bridge.ros_process import Pump, run_node
 
 from .policy_swap import Candidate, SwapRejected, validate
 
@@ -259,47 +255,26 @@ class PolicyNode(Node):
         self.status_pub.publish(String(data=json.dumps(self.status())))
 
 
-def _spin_quietly(executor) -> None:
-    with contextlib.suppress(ExternalShutdownException, KeyboardInterrupt):
-        executor.spin()
+def close(node: PolicyNode) -> None:
+    """The last status (once the services' thread is gone), and the counts on stdout."""
+    node.publish_status()
+    node.status_pub.wait_for_all_acked(Duration(seconds=1.0))
+    print("policy_node counts: " + json.dumps(node.status()), flush=True)
 
 
 def main(args: list[str] | None = None) -> int:
     """Run the node until SIGINT/SIGTERM; 2 if the initial policy is rejected.
 
-    (rclpy 7 / Jazzy has no `with rclpy.init()`; init and try_shutdown bracket the node.)
+    The one node idiom (sim_bridge.ros_process.run_node): the control path has the main
+    thread, services and the status timer an executor on a second one.
     """
-    ensure_local_discovery()
-    # Our own SIGINT/SIGTERM handlers ask the control loop to stop, so that the last status
-    # can still be published; rclpy's would shut the context down under it.
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
-    try:
-        try:
-            node = PolicyNode()
-        except SwapRejected as e:
-            print(f"qmlp policy-node: error: {e}", flush=True)
-            return 2
 
-        stop_on_signals(node)
-        exit_with_parent()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        services = threading.Thread(target=_spin_quietly, args=(executor,), name="policy-node-services",
-                                    daemon=True)
-        services.start()
-        try:
-            node.run_control()
-        finally:
-            executor.shutdown(timeout_sec=1.0)
-            services.join(timeout=2.0)
-            node.publish_status()
-            node.status_pub.wait_for_all_acked(Duration(seconds=1.0))
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            print("policy_node counts: " + json.dumps(node.status()), flush=True)
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    def run(node: PolicyNode, _executor) -> int:
+        node.run_control()
+        return 0
+
+    try:
+        return run_node(PolicyNode, run, argv=sys.argv if args is None else args, executor="thread", close=close)
+    except SwapRejected as e:
+        print(f"qmlp policy-node: error: {e}", flush=True)
+        return 2

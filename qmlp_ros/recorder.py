@@ -41,12 +41,13 @@ At exit it prints the per-topic counts (its own) and a last line `recorded: {jso
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from rclpy.node import Node
 
 from sim_bridge import topics as contract
 
@@ -232,24 +233,19 @@ class Recorder:
     def run_loop(self, should_stop, max_wait_s: float = 0.05) -> None:
         """Record until should_stop() is true, then drain what is queued.
 
-        One wait set over all subscriptions (rclpy's wait_for_message uses the same API):
-        one wake-up takes everything queued, where an executor pays its overhead per message.
+        One wait set over all subscriptions (sim_bridge.ros_process.Pump, waiting only): one
+        wake-up takes everything queued, where an executor pays its overhead per message.
         """
-        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        from sim_bridge.ros_process import Pump
 
-        ws = None
+        pump = None
         while not should_stop():
             now = time.monotonic()
             if now - self._last_graph_poll >= GRAPH_POLL_S and self.resolve_pending():
-                ws = None
-            if ws is None:
-                subs = [t.sub for t in self.topics if t.sub is not None]
-                ws = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, self.node.context.handle)
-            ws.clear_entities()
-            for s in subs:
-                ws.add_subscription(s.handle)
-            timeout = max(0.0, min(max_wait_s, self.flush_period - (now - self._last_flush)))
-            ws.wait(int(timeout * 1e9))
+                pump = None
+            if pump is None:
+                pump = Pump(self.node, [t.sub for t in self.topics if t.sub is not None])
+            pump.wait(max(0.0, min(max_wait_s, self.flush_period - (now - self._last_flush))))
             self.drain()
             if time.monotonic() - self._last_flush >= self.flush_period:
                 self.flush()
@@ -299,48 +295,67 @@ def project_facts() -> dict[str, str]:
     return {"project_version": version, "git_revision": rev}
 
 
-def record(cfg: RecordConfig, ros_args: list[str] | None = None, out=print) -> BagMetadata:
-    """Run the recorder until SIGINT/SIGTERM (or cfg.duration); returns the finished bag's metadata."""
-    import rclpy
-    from rclpy.signals import SignalHandlerOptions
+class RecorderNode(Node):
+    """The `qmlp record` process's node: a Recorder of its own subscriptions, run by `run_loop`."""
 
-    from sim_bridge.ros_env import ensure_local_discovery, exit_with_parent
+    stop_requested = False
+    """set by SIGINT/SIGTERM (run_node's handlers): the loop drains what is queued and the bag is finished"""
 
-    ensure_local_discovery()
-    stop = {"signal": None}
-
-    def on_signal(signum, _frame):
-        stop["signal"] = signum
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    exit_with_parent()
-    run_meta: dict[str, Any] = dict(cfg.meta) | project_facts() | {
-        "recorder_started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-    bag = BagWriter(cfg.out, run_metadata=run_meta)
-    deadline = time.monotonic() + cfg.duration if cfg.duration > 0 else None
-    rclpy.init(args=["qmlp-record", *(ros_args or [])], signal_handler_options=SignalHandlerOptions.NO)
-    try:
-        node = rclpy.create_node("qmlp_recorder", start_parameter_services=False)
+    def __init__(self, bag: BagWriter, cfg: RecordConfig) -> None:
+        super().__init__("qmlp_recorder", start_parameter_services=False)
         try:
-            rec = Recorder(node, bag, list(cfg.topics), cfg.depth, cfg.flush_period)
-            out(f"recording {len(rec.topics)} topics to {bag.dir}")
-            try:
-                rec.run_loop(lambda: stop["signal"] is not None or (deadline is not None
-                                                                    and time.monotonic() >= deadline))
-            finally:
-                meta = rec.close()
+            self.recorder = Recorder(self, bag, list(cfg.topics), cfg.depth, cfg.flush_period)
+        except BaseException:
+            self.destroy_node()
+            raise
+        self.deadline = time.monotonic() + cfg.duration if cfg.duration > 0 else None
+        self.meta: BagMetadata | None = None
+
+    def run(self) -> int:
+        deadline = self.deadline
+        self.recorder.run_loop(lambda: self.stop_requested or (deadline is not None and time.monotonic() >= deadline))
+        return 0
+
+    def close(self) -> None:
+        """Finish the bag (summary, statistics, metadata), whatever happened before."""
+        try:
+            self.meta = self.recorder.close()
         finally:
-            node.destroy_node()
-    finally:
-        if not bag.closed:
+            if not self.recorder.bag.closed:
+                self.recorder.bag.close()
+
+
+def record(cfg: RecordConfig, ros_args: list[str] | None = None, out=print) -> BagMetadata:
+    """Run the recorder until SIGINT/SIGTERM (or cfg.duration); returns the finished bag's metadata.
+
+    The one node idiom (sim_bridge.ros_process.run_node); `ros_args`: what follows `--ros-args`.
+    """
+    from sim_bridge.ros_process import run_node
+
+    made: list[RecorderNode] = []
+
+    def make() -> RecorderNode:
+        run_meta: dict[str, Any] = dict(cfg.meta) | project_facts() | {
+            "recorder_started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        bag = BagWriter(cfg.out, run_metadata=run_meta)
+        try:
+            node = RecorderNode(bag, cfg)
+        except BaseException:
             bag.close()
-        rclpy.try_shutdown()
-        for s, h in old.items():
-            signal.signal(s, h)
+            raise
+        made.append(node)
+        out(f"recording {len(node.recorder.topics)} topics to {bag.dir}")
+        return node
+
+    argv = ["qmlp-record", "--ros-args", *ros_args] if ros_args else ["qmlp-record"]
+    run_node(make, lambda node, _: node.run(), argv=argv, close=RecorderNode.close)
+    meta = made[0].meta
+    assert meta is not None  # close() ran, or its error propagated
+    bag_dir = made[0].recorder.bag.dir
     counts = meta.counts()
     width = max((len(k) for k in counts), default=0)
-    out(f"{bag.dir}: {meta.message_count} messages, {meta.duration_ns / 1e9:.2f} s")
+    out(f"{bag_dir}: {meta.message_count} messages, {meta.duration_ns / 1e9:.2f} s")
     for name, n in counts.items():
         out(f"  {name:<{width}}  {n:>9}")
-    out("recorded: " + json.dumps({"bag": str(bag.dir), "messages": meta.message_count, "counts": counts}))
+    out("recorded: " + json.dumps({"bag": str(bag_dir), "messages": meta.message_count, "counts": counts}))
     return meta

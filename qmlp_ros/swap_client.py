@@ -5,17 +5,20 @@ from __future__ import annotations
 import rclpy
 from rclpy.parameter import Parameter
 
-from sim_bridge.ros_env import ensure_local_discovery
+from sim_bridge.ros_process import ensure_local_discovery, init
 
 
 def swap(policy: str, node_name: str = "policy_node", timeout: float = 10.0, argv: list[str] | None = None,
          ) -> tuple[bool, str]:
-    """(accepted, reason) from the node's SetParametersResult; (False, why) if the node is not there."""
+    """(accepted, reason) from the node's SetParametersResult; (False, why) if the node is not there.
+
+    Bad ROS arguments in `argv` raise sim_bridge.ros_process.RosArgsError.
+    """
     from rclpy.parameter_client import AsyncParameterClient
 
     ensure_local_discovery()
     context = rclpy.Context()
-    rclpy.init(args=argv, context=context)
+    init(argv or ["qmlp-swap"], context)
     try:
         node = rclpy.create_node("qmlp_swap", context=context, start_parameter_services=False)
         executor = rclpy.executors.SingleThreadedExecutor(context=context)

@@ -1,6 +1,6 @@
-"""Closed-loop scenario tests in a few lines: the `closed_loop` pytest fixture.
+"""Closed-loop scenario tests in a few lines: the `closed_loop` pytest fixture and what it is made of.
 
-Register the plugin once (in a conftest.py: `pytest_plugins = ["qmlp_ros.testing"]`), then:
+Register the plugin once (in a conftest.py: `pytest_plugins = ["qmlp_ros.pytest_plugin"]`), then:
 
     import pytest
     from sim_bridge import topics as T
@@ -40,6 +40,10 @@ teardown is stopped by PID.
 Each test gets a ROS domain of its own from the `ros_domain` fixture. The plugin brings a
 default one (a machine-wide lease through lock files, as the project's tests do); a
 `ros_domain` fixture of your own conftest.py takes precedence.
+
+This module needs no pytest (the benchmarks use `leased_domain` and `random_policy`); the
+fixtures themselves are in qmlp_ros/pytest_plugin.py. A failed loop raises `LoopFailed`, an
+AssertionError, so a test fails with the parts' log tails.
 """
 
 from __future__ import annotations
@@ -51,13 +55,15 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
-import pytest
-
 from .launcher import PERTURBATION_PARAMS, SimConfig, SimResult, SimRun
 
 LOG_TAIL_CHARS = 2000
 LOCK_DIR = Path(os.environ.get("QMLP_DOMAIN_LOCKS", "/tmp/qmlp-ros-domain-locks"))
 DOMAIN_RANGE = range(20, 160)
+
+
+class LoopFailed(AssertionError):
+    """A closed loop that failed (a part crashed, fewer episodes than asked, timeout); the message has the log tails."""
 
 
 @dataclass
@@ -125,11 +131,11 @@ class RunningLoop:
         return self.sim.episode_ends
 
     def wait_for_episodes(self, n: int, timeout: float = 120.0) -> None:
-        """Block until `n` episodes have ended (pytest.fail on timeout or an early bridge exit)."""
+        """Block until `n` episodes have ended (LoopFailed on timeout or an early bridge exit)."""
         try:
             self.sim.wait_for(lambda ends: len(ends) >= n, timeout)
         except TimeoutError as e:
-            pytest.fail(str(e))
+            raise LoopFailed(str(e)) from None
 
     def kill(self, part: str, sig: int | None = None) -> None:
         """Send `sig` (default SIGKILL) to one part by PID; its exit is then not a failure."""
@@ -152,7 +158,7 @@ class RunningLoop:
             res = self.sim.wait()
             self.run = LoopRun(res, self.bag, self.sim.pids, self.sim.cfg)
             if self.check and not res.ok:
-                pytest.fail("closed loop failed: " + "; ".join(res.failures) + "\n" + self.run.log_tails())
+                raise LoopFailed("closed loop failed: " + "; ".join(res.failures) + "\n" + self.run.log_tails())
         return self.run
 
     def stop(self) -> None:
@@ -240,21 +246,3 @@ def leased_domain():
             f.close()
         return
     raise RuntimeError(f"no free ROS_DOMAIN_ID in {DOMAIN_RANGE}")
-
-
-@pytest.fixture
-def ros_domain():
-    """A ROS_DOMAIN_ID of this test's own (overridden by a conftest.py fixture of the same name)."""
-    with leased_domain() as d:
-        yield d
-
-
-@pytest.fixture
-def closed_loop(ros_domain, tmp_path):
-    """Start closed loops (bridge + policy node + recorder) in this test's ROS domain; see qmlp_ros.testing."""
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    loops = ClosedLoop(tmp_path)
-    try:
-        yield loops
-    finally:
-        loops.close()

@@ -118,14 +118,10 @@ import math
 import time
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -137,10 +133,8 @@ from .envs import EnvError
 from .joints import joint_reader
 from .params import FIELDS, BridgeConfig, EnvLimits, config_from_values, effective_latency, problems
 from .perturb import Bernoulli, Jitter, mujoco_model
-from .pump import Pump
-from .ros_env import ensure_local_discovery, exit_with_parent, stop_on_signals
+from .ros_process import Pump, RosArgsError, run_node
 
-ROS_ARG_ERRORS = (_rclpy.RCLError, _rclpy.RCLInvalidROSArgsError, _rclpy.UnknownROSArgsError)
 NODE_NAME = "sim_bridge"
 HOUSEKEEPING_S = 0.02
 SPIN_S = 0.0015
@@ -660,31 +654,20 @@ class BridgeNode(Node):
 
 
 def main(env_id: str, max_episode_steps: int = 0, ros_args: list[str] | None = None) -> int:
-    """Run the bridge until done; returns the exit status. Raises BridgeError for a bad start."""
-    ensure_local_discovery()
-    args = ["qmlp-bridge", "--ros-args", *ros_args] if ros_args else ["qmlp-bridge"]
-    try:
-        # Our own SIGINT/SIGTERM handlers (below) ask the loop to stop, so that it can still
-        # publish its last status; rclpy's would shut the context down under it.
-        try:
-            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-        except ROS_ARG_ERRORS as e:
-            raise BridgeError(f"cannot start ROS with arguments {' '.join(args[1:])!r}: {e}") from None
-        node = BridgeNode(env_id, max_episode_steps)
+    """Run the bridge until done; returns the exit status. Raises BridgeError for a bad start.
 
-        stop_on_signals(node)
-        exit_with_parent()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        try:
-            rc = node.run(executor)
-            node.finish()
-            return rc
-        finally:
-            executor.shutdown(timeout_sec=0)
-            node.close()
-            node.destroy_node()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return 0
-    finally:
-        rclpy.try_shutdown()
+    The one node idiom (sim_bridge.ros_process.run_node): SIGINT/SIGTERM set `stop_requested`,
+    the loop spins the executor itself between steps, the last status goes out before close.
+    """
+
+    def run(node: BridgeNode, executor) -> int:
+        rc = node.run(executor)
+        node.finish()
+        return rc
+
+    argv = ["qmlp-bridge", "--ros-args", *ros_args] if ros_args else ["qmlp-bridge"]
+    try:
+        return run_node(lambda: BridgeNode(env_id, max_episode_steps), run, argv=argv, executor="caller",
+                        close=BridgeNode.close)
+    except RosArgsError as e:
+        raise BridgeError(str(e)) from None

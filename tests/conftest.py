@@ -9,7 +9,7 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 import pytest  # noqa: E402
 
 # closed_loop: the scenario fixture; ros_domain: a leased ROS_DOMAIN_ID, also set in os.environ
-from qmlp_ros.testing import closed_loop, ros_domain  # noqa: E402, F401
+from qmlp_ros.pytest_plugin import closed_loop, ros_domain  # noqa: E402, F401
 from tests.ros_helpers import Proc  # noqa: E402
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 # The lease itself lives in qmlp_ros.testing (users' scenario tests need it too).
 from qmlp_ros.testing import leased_domain  # noqa: E402, F401
-from sim_bridge.ros_env import child_env
+from sim_bridge.ros_process import child_env
 
 
 class Proc:
@@ -59,6 +59,11 @@ class Proc:
 def qmlp_cmd(*args: str) -> list[str]:
     """argv running the qmlp command with this interpreter."""
     return [sys.executable, "-m", "qmlp_ros", *args]
+
+
+def responder_cmd(*args: str) -> list[str]:
+    """argv running the test responder (tests/responder.py, a stand-in policy) with this interpreter."""
+    return [sys.executable, str(Path(__file__).with_name("responder.py")), *args]
 
 
 def wait_for(pred, timeout: float, interval: float = 0.05, what: str = "condition"):

@@ -1,7 +1,7 @@
 """The bridge in lockstep over real DDS: determinism, parity with Gymnasium, clock, services.
 
 Each test starts `qmlp bridge` as its own process in its own ROS domain; the policy side is
-either `python -m sim_bridge.responder` (another process) or a Responder in this process.
+either tests/responder.py (another process) or a Responder in this process.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import SetBool, Trigger
 
 from sim_bridge import topics as T
-from sim_bridge.responder import Responder
-from tests.ros_helpers import qmlp_cmd, wait_for
+from tests.responder import Responder
+from tests.ros_helpers import qmlp_cmd, responder_cmd, wait_for
 
 pytestmark = pytest.mark.ros
 ENV, DT_NS = "HalfCheetah-v5", 50_000_000
@@ -81,8 +81,8 @@ def test_lockstep_same_seed_same_episodes_and_gymnasium_parity(procs, tmp_path):
     runs = []
     for i in range(2):
         rec = tmp_path / f"run{i}.npz"
-        resp = procs.start([*qmlp_cmd()[:2], "sim_bridge.responder", "--env", ENV, "--policy", "random",
-                            "--seed", "1", "--record", str(rec), "--exit-when-done"], f"responder{i}")
+        resp = procs.start(responder_cmd("--env", ENV, "--policy", "random",
+                                          "--seed", "1", "--record", str(rec), "--exit-when-done"), f"responder{i}")
         bridge = procs.start(bridge_cmd(60, seed=5, episodes=2), f"bridge{i}")
         finished(bridge)
         assert resp.wait(20) == 0, resp.output()
@@ -119,7 +119,7 @@ def test_lockstep_same_seed_same_episodes_and_gymnasium_parity(procs, tmp_path):
 # --- bad input and the watchdog ------------------------------------------------------------------
 @pytest.mark.timeout(60)
 def test_bad_actions_are_rejected_or_clipped_and_watchdog_applies_safe_action(procs, client):
-    from sim_bridge.responder import Reply
+    from tests.responder import Reply
 
     good = np.full(6, 0.3)
     prev = {}
@@ -284,7 +284,7 @@ def test_bad_start_exits_2_with_the_reason(procs):
 
 @pytest.mark.timeout(60)
 def test_garbage_actions_never_crash_the_bridge(procs, client):
-    from sim_bridge.responder import Reply
+    from tests.responder import Reply
 
     rng = np.random.default_rng(0)
     specials = np.array([np.nan, np.inf, -np.inf, 1e300, -1e300, 0.0, 5.0])

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from sim_bridge import topics as T
-from sim_bridge.responder import Reply
+from tests.responder import Reply
 from tests.test_bridge_lockstep import DT_NS, bridge_cmd, client, finished  # noqa: F401 - client is a fixture
 
 pytestmark = pytest.mark.ros

@@ -3,7 +3,7 @@
 SIGTERM (`timeout`, a job scheduler) and SIGHUP act like Ctrl-C: every part is stopped in order,
 the bag is finished, the exit status is 1 with `FAILED: interrupted (SIGTERM)`. A `qmlp sim` that
 dies without its cleanup (SIGKILL) cannot stop its parts itself; each part watches its parent
-(sim_bridge.ros_env.exit_with_parent) and takes its own SIGTERM way out, so the recorder still
+(sim_bridge.ros_process.exit_with_parent) and takes its own SIGTERM way out, so the recorder still
 finishes the bag.
 """
 

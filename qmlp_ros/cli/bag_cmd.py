@@ -18,8 +18,7 @@ from .errors import CLIError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("bag", help="inspect, recover, analyze and compare bags", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser("bag", help="inspect, recover, analyze and compare bags", description=__doc__)
     bsub = p.add_subparsers(dest="bag_command", metavar="SUBCOMMAND")
 
     i = bsub.add_parser("info", help="topics, types, counts, duration, rates")

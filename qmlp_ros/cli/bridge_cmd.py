@@ -9,18 +9,16 @@ from __future__ import annotations
 
 import argparse
 
+from .common import add_ros_args
 from .errors import CLIError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("bridge", help="run the MuJoCo sim bridge ROS 2 node", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", default="HalfCheetah-v5", help="Gymnasium env id (default: HalfCheetah-v5)")
+    p = sub.add_parser("bridge", help="run the MuJoCo sim bridge ROS 2 node", description=__doc__)
+    p.add_argument("--env", default="HalfCheetah-v5", help="Gymnasium env id")
     p.add_argument("--max-episode-steps", type=int, default=0,
-                   help="time limit in steps; 0 = the env's own (default: 0)")
-    # An option that swallows the rest: a positional REMAINDER would refuse the leading `--ros-args`.
-    p.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
-                   help="ROS arguments: -p name:=value, -r from:=to, --log-level ...")
+                   help="time limit in steps; 0 = the env's own")
+    add_ros_args(p)
     p.set_defaults(func=run)
 
 
@@ -30,6 +28,6 @@ def run(args: argparse.Namespace) -> int:
     if args.max_episode_steps < 0:
         raise CLIError(f"--max-episode-steps must be >= 0, got {args.max_episode_steps}")
     try:
-        return main(args.env, args.max_episode_steps, args.ros_args)
+        return main(args.env, args.max_episode_steps, args.ros_args or [])
     except BridgeError as e:
         raise CLIError(str(e)) from None

@@ -52,11 +52,17 @@ def dataclass_from_args(cls: type, args: argparse.Namespace, **overrides):
     return cls(**values)
 
 
-class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Appends "(default: X)" to an option's help unless the help already names its default or it has none."""
+class DefaultsHelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The formatter of every `qmlp` subcommand (qmlp_ros.cli.main.QmlpParser).
+
+    Appends "(default: X)" to an option's help unless the help already names its default or it
+    has none (None, or an empty list); descriptions and epilogs keep the line breaks they are
+    written with (the subcommands' docstrings hold tables and examples).
+    """
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
-        if "(default" in text or action.default in (None, argparse.SUPPRESS):
+        no_default = action.default in (None, argparse.SUPPRESS) or action.default in ([], ())
+        if "(default" in text or no_default:
             return text
         return super()._get_help_string(action)

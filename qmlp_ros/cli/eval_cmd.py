@@ -15,15 +15,15 @@ from .errors import CLIError
 
 def register(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a policy file (optionally with action/observation noise)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__)
     p.add_argument("policy", metavar="POLICY", help="a .safetensors policy file (e.g. RUN_DIR/best.safetensors)")
     p.add_argument("--episodes", type=int, default=10, help="deterministic episodes (default 10)")
     p.add_argument("--seed", type=int, default=0, help="episode i is seeded SEED + i (default 0)")
     p.add_argument("--env", help="Gymnasium env id (default: the env on the policy's card)")
     p.add_argument("--action-noise", type=float, default=0.0, metavar="SIGMA",
-                   help="std of the clipped Gaussian added to each action (paper: 0.05..0.25; default 0)")
+                   help="std of the clipped Gaussian added to each action (paper: 0.05..0.25)")
     p.add_argument("--obs-noise", type=float, default=0.0, metavar="SIGMA",
-                   help="std of the clipped Gaussian added to each observation (paper: 0.01..0.05; default 0)")
+                   help="std of the clipped Gaussian added to each observation (paper: 0.01..0.05)")
     p.add_argument("--json", action="store_true", help="print a JSON object with per-episode returns and lengths")
     p.set_defaults(func=run)
 

@@ -10,6 +10,7 @@ import argparse
 import importlib
 import sys
 
+from .dataclass_args import DefaultsHelpFormatter
 from .errors import CLIError
 
 # Modules that define subcommands, in the order `qmlp --help` lists them.
@@ -31,8 +32,17 @@ COMMAND_MODULES = [
 ]
 
 
+class QmlpParser(argparse.ArgumentParser):
+    """The parser of `qmlp` and, through add_subparsers (which makes parsers of its own class), of
+    every subcommand at every depth: one help formatter, DefaultsHelpFormatter, everywhere."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", DefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="qmlp", description=__doc__.splitlines()[0])
+    parser = QmlpParser(prog="qmlp", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"qmlp-ros {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:

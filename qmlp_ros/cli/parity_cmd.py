@@ -17,7 +17,7 @@ from .errors import CLIError
 
 def register(sub) -> None:
     p = sub.add_parser("check-parity", help="ROS lockstep returns == in-process eval returns, or where they differ",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__)
     p.add_argument("policy", metavar="POLICY", help="a .safetensors policy file")
     p.add_argument("--env", help="Gymnasium env id (default: the env on the policy's card)")
     p.add_argument("--episodes", type=int, default=3, help="episodes on each side (default 3)")

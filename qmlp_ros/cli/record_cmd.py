@@ -10,21 +10,21 @@ from __future__ import annotations
 import argparse
 import time
 
+from .common import add_ros_args
 from .errors import CLIError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("record", help="record topics to a rosbag2-compatible MCAP bag", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser("record", help="record topics to a rosbag2-compatible MCAP bag", description=__doc__)
     p.add_argument("--topics", nargs="+", metavar="TOPIC", help="topics to record (default: all of the project's)")
     p.add_argument("--out", help="bag directory to create (default bags/<time>-record/)")
-    p.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE",
+    p.add_argument("--meta", action="append", metavar="KEY=VALUE",
                    help="run metadata stored in the bag (repeatable), e.g. --meta env=HalfCheetah-v5")
     p.add_argument("--depth", type=int, default=None, help="subscription queue depth per topic (default 10000)")
     p.add_argument("--flush-period", type=float, default=None,
                    help="seconds between chunk flushes, the most a SIGKILL loses (default 0.5)")
     p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (default: at Ctrl-C)")
-    p.add_argument("ros_args", nargs=argparse.REMAINDER, help="--ros-args ... (standard ROS 2 arguments)")
+    add_ros_args(p)
     p.set_defaults(func=run)
 
 
@@ -33,7 +33,7 @@ def parse_meta(pairs: list[str]) -> tuple[tuple[str, str], ...]:
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key:
-            raise CLIError(f"--meta expects KEY=VALUE, received {pair!r}")
+            raise CLIError(f"--meta expects KEY=VALUE, got {pair!r}")
         out.append((key, value))
     return tuple(out)
 
@@ -42,23 +42,21 @@ def run(args: argparse.Namespace) -> int:
     from qmlp_ros.bag.schema import SchemaError
     from qmlp_ros.bag.writer import BagExistsError
     from qmlp_ros.recorder import DEFAULT_DEPTH, FLUSH_PERIOD_S, RecordConfig, record
+    from sim_bridge.ros_process import RosArgsError
 
     depth = DEFAULT_DEPTH if args.depth is None else args.depth
     flush = FLUSH_PERIOD_S if args.flush_period is None else args.flush_period
     if depth < 1:
-        raise CLIError(f"--depth must be at least 1, received {depth}")
+        raise CLIError(f"--depth must be >= 1, got {depth}")
     if not 0 < flush <= 60:
-        raise CLIError(f"--flush-period must be in (0, 60] seconds, received {flush}")
+        raise CLIError(f"--flush-period must be in (0, 60] seconds, got {flush}")
     for t in args.topics or []:
         if not t.startswith("/"):
-            raise CLIError(f"topic names must be absolute, received {t!r} (did you mean /{t}?)")
-    ros_args = [a for a in args.ros_args if a != "--"]
-    if ros_args and ros_args[0] != "--ros-args":
-        raise CLIError(f"unexpected arguments {ros_args}; ROS arguments go after --ros-args")
+            raise CLIError(f"topic names must be absolute, got {t!r} (did you mean /{t}?)")
     cfg = RecordConfig(out=args.out or time.strftime("bags/%Y%m%d-%H%M%S-record"), topics=tuple(args.topics or ()),
-                       meta=parse_meta(args.meta), depth=depth, flush_period=flush, duration=args.duration)
+                       meta=parse_meta(args.meta or []), depth=depth, flush_period=flush, duration=args.duration)
     try:
-        record(cfg, ros_args, out=lambda s: print(s, flush=True))
-    except (BagExistsError, SchemaError) as e:
+        record(cfg, args.ros_args, out=lambda s: print(s, flush=True))
+    except (BagExistsError, SchemaError, RosArgsError) as e:
         raise CLIError(str(e)) from None
     return 0

@@ -15,12 +15,11 @@ from .errors import CLIError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("report", help="Tables I and II and learning curves of training runs", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser("report", help="Tables I and II and learning curves of training runs", description=__doc__)
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories, or folders holding them")
     p.add_argument("--out", metavar="DIR", help="write report.md and the curve PNGs here (default: print only)")
     p.add_argument("--smooth", type=int, default=8, metavar="K",
-                   help="plot curves averaged over K consecutive evaluations (paper: 8 main, 12 ablations; default 8)")
+                   help="plot curves averaged over K consecutive evaluations (paper: 8 main, 12 ablations)")
     p.add_argument("--table-smooth", type=int, default=1, metavar="K",
                    help="compute the tables on curves smoothed over K points (default 1: the raw seed-mean curve)")
     p.set_defaults(func=run)

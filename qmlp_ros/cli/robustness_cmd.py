@@ -21,7 +21,7 @@ from .errors import CLIError
 
 def register(sub) -> None:
     p = sub.add_parser("robustness", help="Tables III and IV: best checkpoints under action/observation noise",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__)
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories, or folders holding them")
     p.add_argument("--episodes", type=int, default=10, help="deterministic episodes per noise level (default 10)")
     p.add_argument("--seed", type=int, default=0, help="episode i is seeded SEED + i, for every policy (default 0)")

@@ -59,14 +59,13 @@ def run_policy_node(args: argparse.Namespace) -> int:
 
 def run_swap(args: argparse.Namespace) -> int:
     from qmlp_ros.swap_client import swap
-    from sim_bridge.ros_process import ROS_ARG_ERRORS
+    from sim_bridge.ros_process import RosArgsError
 
     from .errors import CLIError
 
-    argv = ros_argv("qmlp", args.ros_args)
     try:
-        ok, reason = swap(os.path.abspath(args.policy), args.node, args.timeout, argv)
-    except ROS_ARG_ERRORS as e:
-        raise CLIError(f"cannot start ROS with arguments {' '.join(argv[1:])!r}: {e}") from None
+        ok, reason = swap(os.path.abspath(args.policy), args.node, args.timeout, ros_argv("qmlp", args.ros_args))
+    except RosArgsError as e:
+        raise CLIError(str(e)) from None
     print(("accepted: " if ok else "rejected: ") + reason)
     return 0 if ok else 1

@@ -13,7 +13,7 @@ from .errors import CLIError
 
 def register(sub) -> None:
     p = sub.add_parser("sweep", help="train envs x algos x actors x seeds, locally or on Ray", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter, epilog=config_keys_help())
+                       epilog=config_keys_help())
     p.add_argument("config", metavar="CONFIG", help="YAML sweep config (keys: out, envs, algos, actors, seeds, "
                    "steps, preset, train)")
     p.add_argument("--backend", choices=("local", "ray"), default="local",

@@ -1,6 +1,6 @@
 """A minimal stand-in for the policy node: answers every observation, optionally records.
 
-For tests and benchmarks of the bridge, not for control. It answers each
+A test stand-in (not installed with the package): for the bridge's tests, not for control. It answers each
 `/qmlp/observation` with a `/qmlp/action` stamped with the observation's stamp, by one of
 the built-in `--policy` rules:
     zeros    the zero action
@@ -10,7 +10,7 @@ and, with `--record FILE.npz`, saves what it saw: observation stamps (ns) and ve
 actions it sent, `/qmlp/step` stamps and values, and the `/qmlp/episode` events (JSON).
 With `--exit-when-done` it exits once `/qmlp/bridge_status` says the bridge is done.
 
-    python -m sim_bridge.responder --env HalfCheetah-v5 --policy random --record out.npz
+    python -m tests.responder --env HalfCheetah-v5 --policy random --record out.npz
 The `Responder` class is the same thing in-process, with any `answer(stamp_ns, obs)`;
 call `connect()` once the bridge is up: it answers only when it can also see everything
 the bridge publishes, so a recording made by it misses nothing.
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import time
 from collections.abc import Callable
@@ -32,8 +31,8 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from . import topics as T
-from .pump import Pump
+from sim_bridge import topics as T
+from sim_bridge.ros_process import Pump, run_node
 
 
 class Reply(NamedTuple):
@@ -80,6 +79,7 @@ class Responder(Node):
         self.perturbations: list[dict] = []
         self.status: dict = {}
         self.n_obs = 0
+        self.stop_requested = False  # set by SIGINT/SIGTERM (run_node's handlers)
 
     # --- callbacks ---------------------------------------------------------------------------
     def _on_obs(self, msg: JointState) -> None:
@@ -163,7 +163,7 @@ class Responder(Node):
 
 
 def policy(name: str, env_id: str, seed: int) -> Answer:
-    from .envs import env_info
+    from sim_bridge.envs import env_info
 
     info = env_info(env_id)
     low, high = np.asarray(info.action_low), np.asarray(info.action_high)
@@ -177,12 +177,7 @@ def policy(name: str, env_id: str, seed: int) -> Answer:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import rclpy
-    from rclpy.signals import SignalHandlerOptions
-
-    from .ros_env import ensure_local_discovery
-
-    p = argparse.ArgumentParser(prog="python -m sim_bridge.responder", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m tests.responder", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="HalfCheetah-v5")
     p.add_argument("--policy", default="random", choices=("zeros", "random"))
@@ -191,30 +186,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--exit-when-done", action="store_true", help="exit when the bridge's status says done")
     p.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[])
     args = p.parse_args(argv)
-    ensure_local_discovery()
-    rclpy.init(args=["responder", "--ros-args", *args.ros_args] if args.ros_args else ["responder"],
-               signal_handler_options=SignalHandlerOptions.NO)
-    stop = []
-    signal.signal(signal.SIGINT, lambda *_: stop.append(1))
-    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-    node = Responder(policy(args.policy, args.env, args.seed), record=bool(args.record),
-                     watch=bool(args.record) or args.exit_when_done)
-    try:
+
+    def make() -> Responder:
+        return Responder(policy(args.policy, args.env, args.seed), record=bool(args.record),
+                         watch=bool(args.record) or args.exit_when_done)
+
+    def run(node: Responder, _executor) -> int:
         node.connect(timeout_s=60.0)
         print("responder ready", flush=True)
-        while not stop and rclpy.ok():
+        while not node.stop_requested and node.context.ok():
             node.pump(0.05)
             if args.exit_when_done and node.status.get("state") in ("done", "stopped"):
                 for _ in range(5):  # what the bridge sent just before its last status
                     node.pump(0.01)
                 print(json.dumps(node.status), flush=True)
                 break
-    finally:
+        return 0
+
+    def close(node: Responder) -> None:
         if args.record:
             node.save(args.record)
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+
+    return run_node(make, run, argv=["responder", "--ros-args", *args.ros_args] if args.ros_args else ["responder"],
+                    close=close)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,216 @@
+"""ROS process plumbing, in one place: how every node process of the project starts, waits and stops.
+
+- The process environment: `ensure_local_discovery`, `child_env`, `PARENT_PID_VAR` (DDS stays
+  on this machine; a part started by `qmlp sim` knows its launcher and does not outlive it).
+- `run_node()`: the one `main` of every node process (the bridge, the policy node, the
+  recorder, the test responder). See its docstring for the order of start and stop.
+- `Pump`: a wait set over a few subscriptions, the fast path of the bridge's, the policy
+  node's, the recorder's and the responder's loops.
+
+Private rclpy API used here, and why (each pinned by tests/test_ros_process.py, so an rclpy
+upgrade that changes it fails there, not in a closed loop):
+- `_rclpy.WaitSet` (the C extension's wait set; `rclpy.wait_for_message` uses it too):
+  rclpy's executors rebuild a wait set of every entity and walk Python generators for each
+  callback, which is most of the cost of a lockstep round trip; waiting on the loop's own
+  subscriptions and taking every message that is ready is several times cheaper.
+- `_rclpy.RCLError`, `_rclpy.RCLInvalidROSArgsError`, `_rclpy.UnknownROSArgsError`: what
+  `rclpy.init` raises for bad `--ros-args`; rclpy exports no public names for them.
+Checked on rclpy 7.1.6 (Jazzy).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterable
+from typing import Any, Literal, Protocol, TypeVar
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.signals import SignalHandlerOptions
+
+# --- the process environment -----------------------------------------------------------------
+PARENT_PID_VAR = "QMLP_PARENT_PID"
+"""set by `qmlp sim`'s launcher in each part's environment: the PID the part must not outlive"""
+PARENT_POLL_S = 0.5
+
+
+def ensure_local_discovery(env: dict | None = None) -> dict:
+    """Set ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unless the user set it; in `env` or os.environ."""
+    target: Any = os.environ if env is None else env
+    target.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    return target
+
+
+def child_env(domain_id: int | None = None, **extra: str) -> dict:
+    """os.environ for a child process: local discovery, and ROS_DOMAIN_ID if given."""
+    env = ensure_local_discovery(dict(os.environ))
+    if domain_id is not None:
+        env["ROS_DOMAIN_ID"] = str(domain_id)
+    env.update(extra)
+    return env
+
+
+def exit_with_parent() -> None:
+    """Send this process SIGTERM once the process named by QMLP_PARENT_PID is no longer its parent.
+
+    A part started by `qmlp sim` (bridge, policy node, recorder) runs in a session of its own, so
+    nothing else stops it if the launcher dies without its cleanup (SIGKILL, a crash). SIGTERM
+    takes the part's usual orderly way out: the bridge and the policy node publish their last
+    status, the recorder finishes its bag. Polls os.getppid() every PARENT_POLL_S from a daemon
+    thread; does nothing when the variable is unset (a part started by hand).
+    """
+    want = os.environ.get(PARENT_PID_VAR)
+    if not want:
+        return
+
+    def watch() -> None:
+        while os.getppid() == int(want):
+            time.sleep(PARENT_POLL_S)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+# --- starting and stopping a node process ----------------------------------------------------
+ROS_ARG_ERRORS: tuple[type[Exception], ...] = (_rclpy.RCLError, _rclpy.RCLInvalidROSArgsError,
+                                               _rclpy.UnknownROSArgsError)
+"""what rclpy.init raises for bad ROS arguments (private names: see the module docstring)"""
+
+
+class RosArgsError(ValueError):
+    """Bad ROS arguments (`--ros-args ...`): the message names them and rcl's reason."""
+
+
+def init(argv: list[str], context: rclpy.Context | None = None) -> None:
+    """rclpy.init without rclpy's signal handlers; bad ROS arguments raise RosArgsError."""
+    try:
+        rclpy.init(args=argv, context=context, signal_handler_options=SignalHandlerOptions.NO)
+    except ROS_ARG_ERRORS as e:
+        raise RosArgsError(f"cannot start ROS with arguments {' '.join(argv[1:])!r}: {e}") from None
+
+
+class StoppableNode(Protocol):
+    """What run_node needs of a node: a loop that ends once `stop_requested` is set, and destroy_node."""
+
+    stop_requested: bool
+
+    def destroy_node(self) -> Any: ...
+
+
+N = TypeVar("N", bound=StoppableNode)
+Spin = Literal["none", "caller", "thread"]
+
+
+def _spin_quietly(executor: SingleThreadedExecutor) -> None:
+    with contextlib.suppress(ExternalShutdownException, KeyboardInterrupt):
+        executor.spin()
+
+
+def run_node(make: Callable[[], N], run: Callable[[N, SingleThreadedExecutor | None], int], *, argv: list[str],
+             executor: Spin = "none", close: Callable[[N], object] | None = None) -> int:
+    """Run one node in this process until its loop ends or SIGINT/SIGTERM; returns the exit status.
+
+    In order:
+    1. local discovery; SIGINT and SIGTERM handlers that set `node.stop_requested` (rclpy's own
+       handlers are off: they would shut the context down under the loop, which could then not
+       publish its last status or finish its bag); the parent watch (`exit_with_parent`).
+    2. `rclpy.init(args=argv)`: bad ROS arguments raise RosArgsError.
+    3. `node = make()` (a signal that came meanwhile sets `node.stop_requested` at once), and
+       for `executor` "caller" an executor holding the node, handed to `run` to spin between
+       steps; "thread": an executor spinning on a daemon thread (services, parameters,
+       timers) while `run` has the main thread; "none": no executor.
+    4. `rc = run(node, executor or None)`: the node's loop.
+    5. Always, in this order: the executor shut down (before the context: left to the garbage
+       collector it destroys its guard condition after the context is gone, "Exception ignored
+       in Executor.__del__"), its thread joined, `close(node)` (last status, files),
+       `node.destroy_node()`, `rclpy.try_shutdown()`, the old signal handlers back.
+    An ExternalShutdownException (the context shut down under the loop) or KeyboardInterrupt
+    is an orderly stop: exit status 0. An exception of `make` (a bad start) propagates after
+    the shutdown.
+    """
+    ensure_local_discovery()
+    made: list[Any] = []
+    stopped: list[int] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stopped.append(signum)
+        for node in made:
+            node.stop_requested = True
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    rc = 0
+    try:
+        exit_with_parent()
+        init(argv)
+        node = make()
+        made.append(node)
+        if stopped:
+            node.stop_requested = True
+        ex = thread = None
+        try:
+            if executor != "none":
+                ex = SingleThreadedExecutor()
+                ex.add_node(node)  # type: ignore[arg-type]  # a Node by the protocol's use
+            if executor == "thread":
+                thread = threading.Thread(target=_spin_quietly, args=(ex,), name="node-services", daemon=True)
+                thread.start()
+            rc = run(node, ex if executor == "caller" else None)
+        finally:
+            if ex is not None:
+                ex.shutdown(timeout_sec=1.0)
+            if thread is not None:
+                thread.join(timeout=2.0)
+            try:
+                if close is not None:
+                    close(node)
+            finally:
+                node.destroy_node()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        rc = 0
+    finally:
+        rclpy.try_shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
+    return rc
+
+
+# --- the fast path: a wait set over a few subscriptions --------------------------------------
+class Pump:
+    """Waits on the given subscriptions only, takes every message that is ready and hands it
+    to the subscription's own callback.
+
+    Everything else of the node (services, parameter services) still goes through an
+    ordinary executor, spun by the caller. A message taken here is never seen by an executor,
+    and vice versa: each message is handled exactly once, by the same callback, whichever path
+    takes it. Uses `_rclpy.WaitSet` (private: see the module docstring).
+    """
+
+    def __init__(self, node: Any, subscriptions: Iterable[Any]) -> None:
+        self.subs = list(subscriptions)
+        self._ws = _rclpy.WaitSet(len(self.subs), 0, 0, 0, 0, 0, node.context.handle)
+
+    def wait(self, timeout_s: float) -> None:
+        """Block until a subscription has a message or `timeout_s` has passed; takes nothing."""
+        ws = self._ws
+        ws.clear_entities()
+        for s in self.subs:
+            ws.add_subscription(s.handle)
+        ws.wait(max(0, int(timeout_s * 1e9)))
+
+    def pump(self, timeout_s: float) -> int:
+        """Wait up to `timeout_s` for a message, then handle all that are ready; returns how many."""
+        self.wait(timeout_s)
+        n = 0
+        for s in self.subs:
+            while True:
+                taken = s.handle.take_message(s.msg_type, s.raw)
+                if taken is None:
+                    break
+                s.callback(taken[0])
+                n += 1
+        return n
