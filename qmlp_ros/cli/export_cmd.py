@@ -20,7 +20,7 @@ CHECK_TOLERANCE = 1e-5
 
 def register(sub) -> None:
     p = sub.add_parser("export", help="export a policy's actor as ONNX (for C++ ros2_control, onnxruntime, ...)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__)
     p.add_argument("policy", help="a .safetensors policy file")
     p.add_argument("--onnx", required=True, metavar="OUT", help="write the ONNX graph here (e.g. policy.onnx)")
     p.add_argument("--json", action="store_true", help="print a JSON object")
