@@ -5,6 +5,9 @@ A benchmark, not a test. Four measurements, one after another, in a ROS domain o
   ros-record   `qmlp sim` lockstep with the recorder: bridge + policy node + recorder processes
   ros-bare     the same without the recorder (--no-bare skips it)
   realtime-10x `qmlp sim --mode realtime --rate-factor 0.1` recorded: period = dt / 10 (5 ms)
+  backends     the policy node alone with `backend numpy` and `backend onnxruntime` (the same policy,
+               exported with `qmlp export --onnx`): its own observation-to-action time, the round
+               trip from an in-process publisher, and the actor's forward in-process, per backend
 and for each ROS run: env steps/s (the bridge's own clock, and the bag's span), observation to
 action latency percentiles (the policy node's own figure, and the bag's from recorder
 reception times), and messages sent vs recorded per topic (policy_status / bridge_status
@@ -12,6 +15,7 @@ counts against the bag's). The targets of issue 7 are checked at the end.
 
     .venv/bin/python benchmarks/loop_speed.py                      # 3 x 1000 steps per run (~1 min)
     .venv/bin/python benchmarks/loop_speed.py --episodes 1 --json  # shorter; JSON for scripts
+    .venv/bin/python benchmarks/loop_speed.py --only-backends       # the backends section alone (~30 s)
 
 The policy is the shipped HalfCheetah Q-MLP if there is one, else the local training run's
 best, else a random Q-MLP of the paper's size (the loop's speed does not depend on its weights).
@@ -127,6 +131,124 @@ def ros_run(policy: Path, tmp: Path, name: str, episodes: int, record: bool, mod
     return out
 
 
+# --- policy node backends ----------------------------------------------------------------------
+BACKENDS = ("numpy", "onnxruntime")
+
+
+def forward_times(policy: Path, onnx_path: Path, n: int) -> dict:
+    """In-process forward of one observation per call, both backends alternating in blocks of 100."""
+    from policies.onnx_policy import load_onnx_policy
+    from policies.policy_file import load_policy
+
+    actors = {"numpy": load_policy(policy).numpy_actor(), "onnxruntime": load_onnx_policy(onnx_path).onnx_actor()}
+    obs = np.random.default_rng(0).standard_normal((n, actors["numpy"].obs_dim)).astype(np.float32)
+    times = {b: [] for b in BACKENDS}
+    for start in range(0, n, 100):
+        for b in BACKENDS:
+            act = actors[b]
+            for x in obs[start:start + 100]:
+                t = time.perf_counter()
+                act(x)
+                times[b].append(time.perf_counter() - t)
+    return {b: pct(np.array(v) * 1e3) for b, v in times.items()}
+
+
+def backend_run(policy: Path, obs_dim: int, backend: str, n: int, tmp: Path, warmup: int = 200) -> dict:
+    """The policy node with `backend` answering n observations one at a time from an in-process peer."""
+    import array
+    import signal
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+
+    from sim_bridge import topics as T
+
+    log = open(tmp / f"policy-node-{backend}.log", "wb")  # noqa: SIM115 - closed below
+    node_proc = subprocess.Popen([sys.executable, "-m", "qmlp_ros", "policy-node", "--policy", str(policy),
+                                  "--backend", backend], stdout=log, stderr=subprocess.STDOUT,
+                                 env=os.environ | {"PYTHONUNBUFFERED": "1"}, start_new_session=True)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    peer = rclpy.create_node("loop_speed_peer", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(peer)
+    got: dict[int, float] = {}
+    status: list[dict] = []
+    pub = peer.create_publisher(JointState, T.OBSERVATION, T.qos("loop"))
+    peer.create_subscription(JointState, T.ACTION, lambda m: got.__setitem__(T.stamp_to_ns(m.header.stamp),
+                                                                             time.perf_counter()), T.qos("loop"))
+    peer.create_subscription(String, T.POLICY_STATUS, lambda m: status.append(json.loads(m.data)), T.qos("latched"))
+    try:
+        deadline = time.monotonic() + 60
+        while pub.get_subscription_count() == 0 or peer.count_publishers(T.ACTION) == 0:
+            ex.spin_once(timeout_sec=0.05)
+            if time.monotonic() > deadline or node_proc.poll() is not None:
+                raise RuntimeError(f"policy node ({backend}) did not come up; see {log.name}")
+        xs = np.random.default_rng(1).standard_normal((warmup + n, obs_dim))
+        rtt = np.empty(n)
+        msg = JointState()
+        msg.position = array.array("d", xs[0].tobytes())
+        while not got:  # a probe until the node answers: both directions matched
+            pub.publish(msg)
+            ex.spin_once(timeout_sec=0.2)
+            if time.monotonic() > deadline or node_proc.poll() is not None:
+                raise RuntimeError(f"policy node ({backend}) never answered; see {log.name}")
+        for k in range(warmup + n):
+            stamp = (k + 1) * 10_000_000
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+            msg.position = array.array("d", xs[k].tobytes())
+            t0 = time.perf_counter()
+            pub.publish(msg)
+            while stamp not in got:
+                ex.spin_once(timeout_sec=1.0)
+                if time.perf_counter() - t0 > 10:
+                    raise RuntimeError(f"no action for observation {k} from the {backend} node; see {log.name}")
+            if k >= warmup:
+                rtt[k - warmup] = got[stamp] - t0
+        deadline = time.monotonic() + 5
+        while not (status and status[-1].get("actions", 0) >= warmup + n) and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.1)
+    finally:
+        ex.shutdown()
+        peer.destroy_node()
+        rclpy.shutdown(context=ctx)
+        if node_proc.poll() is None:
+            os.kill(node_proc.pid, signal.SIGINT)
+            try:
+                node_proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.kill(node_proc.pid, signal.SIGKILL)
+                node_proc.wait(timeout=5)
+        log.close()
+    return {"observations": n, "round_trip_ms": pct(rtt * 1e3),
+            "policy_latency_ms": (status[-1] if status else {}).get("latency_ms")}
+
+
+def backends(policy: Path, tmp: Path, n: int) -> dict:
+    from policies.onnx_policy import save_onnx
+    from policies.policy_file import load_policy
+
+    pol = load_policy(policy)
+    onnx_path = save_onnx(pol, tmp / "policy.onnx")
+    out = {"forward_ms": forward_times(policy, onnx_path, n)}
+    for b in BACKENDS:
+        out[b] = backend_run(policy if b == "numpy" else onnx_path, pol.card.obs_dim, b, n, tmp)
+    return out
+
+
+def render_backends(x: dict) -> list[str]:
+    L = ["", f"policy node backends ({x['numpy']['observations']} observations each, one at a time), ms "
+         "p50/p95/p99/max:",
+         f"  {'backend':<12} {'forward in-process':<34} {'node: obs received -> action sent':<34} "
+         f"{'round trip from a publisher':<34}"]
+    for b in BACKENDS:
+        L.append(f"  {b:<12} {fmt_lat(x['forward_ms'][b]):<34} {fmt_lat(x[b]['policy_latency_ms']):<34} "
+                 f"{fmt_lat(x[b]['round_trip_ms']):<34}")
+    return L
+
+
 # --- report ------------------------------------------------------------------------------------
 def fmt_lat(d: dict | None) -> str:
     return "-" if not d else " / ".join(f"{d[k]:.3f}" for k in ("p50", "p95", "p99", "max"))
@@ -134,6 +256,8 @@ def fmt_lat(d: dict | None) -> str:
 
 def render(r: dict) -> str:
     L = [f"machine: {r['uptime']}  ({r['cpus']} CPUs)", f"policy: {r['policy']}", ""]
+    if "in_process" not in r:  # --only-backends
+        return "\n".join(L[:2] + render_backends(r["backends"]))
     ip = r["in_process"]
     L.append(f"{'run':<14} {'steps/s':>9} {'steps/s':>9}   {'obs->action ms p50/p95/p99/max':<34} {'':<34}")
     L.append(f"{'':<14} {'(bridge)':>9} {'(bag)':>9}   {'policy node':<34} {'bag (recorder times)':<34}")
@@ -159,6 +283,8 @@ def render(r: dict) -> str:
             L.append(f"  period {j['nominal_period_ms']:.1f} ms: {100 * j['within_1ms']:.2f}% within 1 ms (bag); "
                      f"|error| ms p50/p95/p99/max {fmt_lat(j['abs_error_ms'])}; bridge's own period error: "
                      f"{x.get('bridge_period_error_ms')}")
+    if r.get("backends"):
+        L += render_backends(r["backends"])
     L.append("")
     L.append("targets:")
     for k, (ok, got) in r["targets"].items():
@@ -196,6 +322,9 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=3, help="1000-step episodes per lockstep ROS run (default 3)")
     ap.add_argument("--realtime-steps", type=int, default=1000, help="steps of the realtime run (default 1000)")
     ap.add_argument("--no-bare", action="store_true", help="skip the lockstep run without the recorder")
+    ap.add_argument("--backend-steps", type=int, default=2000,
+                    help="observations per policy-node backend (default 2000; 0 skips the section)")
+    ap.add_argument("--only-backends", action="store_true", help="run the policy-node backends section alone")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
@@ -208,12 +337,18 @@ def main() -> int:
         tmp = Path(tmp_s)
         policy, r["policy"] = pick_policy(tmp)
         r["ros_domain"] = domain
+        if args.only_backends:
+            r["backends"] = backends(policy, tmp, args.backend_steps or 2000)
+            print(json.dumps(r, indent=2) if args.json else render(r))
+            return 0
         r["in_process"] = in_process(policy, 1000 * args.episodes)
         r["ros_record"] = ros_run(policy, tmp, "ros_record", args.episodes, record=True)
         if not args.no_bare:
             r["ros_bare"] = ros_run(policy, tmp, "ros_bare", args.episodes, record=False)
         r["realtime_10x"] = ros_run(policy, tmp, "realtime_10x", 1, record=True, mode="realtime", rate_factor=0.1,
                                     max_steps=args.realtime_steps)
+        if args.backend_steps:
+            r["backends"] = backends(policy, tmp, args.backend_steps)
     r["targets"] = check_targets(r)
     if args.json:
         print(json.dumps(r, indent=2))
