@@ -15,7 +15,9 @@ from .common import print_json
 from .errors import CLIError
 
 CHECK_OBSERVATIONS = 256
-CHECK_TOLERANCE = 1e-5
+CHECK_TOLERANCE = 1e-4
+"""a sanity bound, not the parity figure: two float32 implementations differ by rounding (~1e-6 on the
+shipped policies; tests/test_onnx_export.py holds 1e-5); a wrong graph differs by far more"""
 
 
 def register(sub) -> None:
