@@ -26,4 +26,7 @@ Records of the MCAP file, in file order:
 A chunk is closed at least every `flush_period` (0.5 s by default), so a recorder killed
 with SIGKILL leaves every message older than that readable: `qmlp bag recover` rewrites
 such a file with its summary and metadata.yaml.
+
+Reading (reader.py) also takes rosbag2's other storage, sqlite3 (`.db3` files, Humble's
+default; sqlite_storage.py), by metadata.yaml's `storage_identifier`.
 """
