@@ -1,7 +1,8 @@
 """Fault: a training run killed (SIGKILL) again and again, then resumed to completion.
 
 - Three kills at seeded random points of one run, each resumed with `qmlp train --resume`:
-  progress.csv ends with every evaluation step exactly once and the final actor loads.
+  progress.csv ends with every evaluation step exactly once, its numbers are those of the
+  same run uninterrupted, and the final actor loads.
 - The replay log's orphan segments (written by a checkpoint whose state file never
   landed, because the run was killed in between) never corrupt or block a later resume.
 """
@@ -19,9 +20,11 @@ import pytest
 import torch
 
 from policies.policy_file import load_policy
-from tests.train_helpers import last_eval_step
+from tests.train_helpers import last_eval_step, progress_table
 from tests.train_helpers import train_child as start
 from training.buffer import ReplayBuffer
+from training.config import TrainConfig
+from training.loop import train
 from training.progress import read_progress
 
 OBS, ACT = 3, 1
@@ -143,6 +146,9 @@ def test_three_sigkills_at_random_points_then_resume_to_completion(tmp_path):
     assert text.count("resumed ") == KILLS, text[-2000:]  # every restart resumed, none started over
     steps = [int(r["step"]) for r in read_progress(run / "progress.csv")]
     assert steps == list(range(0, CFG["steps"] + 1, CFG["eval_every"])), "every evaluation exactly once"
+    whole = tmp_path / "uninterrupted"
+    train(TrainConfig(**CFG), whole, progress_bar=False, log=lambda *a, **k: None)
+    assert progress_table(run) == progress_table(whole), "killed three times and resumed, it is the uninterrupted run"
     pol = load_policy(run / "last.safetensors", obs_dim=3, act_dim=1)
     assert pol.card.train_steps == CFG["steps"]
     assert np.isfinite(pol.numpy_actor()(np.zeros(3, np.float32))).all()

@@ -97,9 +97,11 @@ def test_xavier_is_sac_default():
     assert torch.count_nonzero(t.l1.bias) > 0
 
 
-def test_init_needs_quadratic_branch():
-    with pytest.raises(ValueError, match="no"):
-        actor("mlp", init="zeros")
+@pytest.mark.parametrize("kind", ["mlp", "lmlp"])
+@pytest.mark.parametrize("init", ["zeros", "zero-output"])
+def test_init_needs_quadratic_branch(kind, init):
+    with pytest.raises(ValueError, match=f"^init '{init}' acts on the quadratic branch; a {kind} actor has none$"):
+        actor(kind, init=init)
 
 
 @pytest.mark.parametrize("kind", ACTOR_KINDS)

@@ -16,24 +16,19 @@ import pytest
 
 from policies.policy_file import load_policy
 from tests.train_helpers import last_eval_step
+from tests.train_helpers import progress_table as table
 from tests.train_helpers import train_child as child
 from training.config import TrainConfig
 from training.loop import train
-from training.progress import read_progress
 
 # Evaluations every 100 steps, mid-episode too (Pendulum episodes are 200 steps); checkpoints at
 # episode ends after every 200 steps: evaluations past the last checkpoint exist when it is killed.
 CFG = dict(env="Pendulum-v1", algo="td3", actor="qmlp", seed=3, steps=1600, start_steps=200, batch_size=32,
            hidden=32, critic_hidden=64, eval_every=100, eval_episodes=1, checkpoint_every=200, buffer_size=10_000)
-DETERMINISTIC = ("step", "eval_mean_return", "eval_std_return", "eval_mean_length", "episodes", "updates")
 
 
 def cli_args(cfg: dict) -> list[str]:
     return [f"--{k.replace('_', '-')}={v}" for k, v in cfg.items()]
-
-
-def table(run_dir: Path) -> list[tuple]:
-    return [tuple(r[c] for c in DETERMINISTIC) for r in read_progress(run_dir / "progress.csv")]
 
 
 def latest_step(run_dir: Path) -> int:

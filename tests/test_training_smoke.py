@@ -1,4 +1,8 @@
-"""Tiny-budget runs of both algorithms with all four actors: the loop runs, learns, evaluates, saves."""
+"""Tiny-budget runs of both algorithms with all four actors: the loop runs, updates, evaluates, saves.
+
+300 steps teach Pendulum nothing measurable, so no return is asserted here: that learning works
+is tests/test_training_learning.py's (TD3 + Q-MLP past -400 in 8k steps).
+"""
 
 from __future__ import annotations
 
@@ -17,7 +21,7 @@ TINY = dict(env="Pendulum-v1", steps=300, start_steps=100, batch_size=32, hidden
 
 @pytest.mark.parametrize("algo", ["td3", "sac"])
 @pytest.mark.parametrize("actor", ACTOR_KINDS)
-def test_tiny_run(tmp_path, algo, actor):
+def test_tiny_run_updates_evaluates_and_saves(tmp_path, algo, actor):
     cfg = TrainConfig(algo=algo, actor=actor, **TINY)
     out = train(cfg, tmp_path, progress_bar=False, log=lambda *a, **k: None)
     assert out["steps"] == 300
