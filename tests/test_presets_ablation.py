@@ -56,9 +56,10 @@ def test_ablation_sweep_config_is_the_papers_ablation():
     assert set(cfg.actors) == {"mlp", "qmlp", "lmlp", "lqmlp"} and cfg.seeds == (0, 1, 2, 3, 4)
     assert len(specs) == 3 * 4 * 5
     # every run's command, as `qmlp train` parses it, is the ablation's actor (what the sweep really runs)
+    parser = build_parser()
     for p in plan(cfg, "/nonexistent/sweep"):
         assert p.status == "new" and p.args[:3] == ["train", "--preset", "ablation"]
-        t = resolve_config(build_parser().parse_args(p.args))
+        t = resolve_config(parser.parse_args(p.args))
         assert (t.hidden, t.kappa, t.init) == EXPECTED[p.spec.actor], p.spec.name
 
 
