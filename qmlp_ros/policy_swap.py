@@ -69,6 +69,7 @@ def validate(path: str, policy_dir: str | None, obs_dim: int | None, act_dim: in
     if onnx and backend != "onnxruntime":
         raise SwapRejected(f"{path}: is an ONNX file and this node runs backend {backend}; start the node with "
                            "backend onnxruntime to serve ONNX files, or pass the .safetensors policy file")
+    pol: Policy
     try:
         if onnx:
             from policies.onnx_policy import load_onnx_policy
