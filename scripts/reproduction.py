@@ -225,7 +225,11 @@ def main() -> int:
         lines.append(f"| {c.env} | {c.algo.upper()} | {c.n_seeds} / {c.base_n_seeds} | {c.top:,.0f} | "
                      f"{c.base_top:,.0f} | {report.fmt_pct(c.improvement)} | {paper} | {verdict(q, m)} |")
     lines += ["", "Top = the mean over seeds of each seed's best evaluation return, the paper's Table I statistic",
-              "(its improvement likewise); the paper's figures beside them are its Table I.", "",
+              "(its improvement likewise); the paper's figures beside them are its Table I. Checked on the",
+              "authors' own published curves (their repository's data/TD3/Hopper-v3 and Walker2d-v3",
+              "progress.csv, 5 seeds per actor, converted to run directories): `qmlp report` gives their",
+              "Table I exactly (Hopper 3437.87 / 3384.06, +1.59%; Walker2d 4159.95 / 3485.84, +19.34%) and",
+              "their Table II (720k / 990k, 27.27%; 565k / 910k, 37.91%).", "",
               "Verdict rule: the difference of the seed means of each seed's best evaluation, against the",
               "larger of the two seed standard deviations; within it is \"no evidence either way\".", "",
               "## Tables I and II (ours)", "", "#" + ("## Table I" + report.to_markdown(rep).split("## Table I", 1)[1])
