@@ -168,7 +168,11 @@ def close(a: float, b: float, atol: float = ATOL, rtol: float = RTOL) -> bool:
 def mismatched(ros: Sequence[float | None], ref: Sequence[float], atol: float = ATOL,
                rtol: float = RTOL) -> list[int]:
     """Episodes whose ROS return is missing or differs from the reference beyond tolerance."""
-    out = [i for i, r in enumerate(ref) if i >= len(ros) or ros[i] is None or not close(ros[i], r, atol, rtol)]
+    out = []
+    for i, r in enumerate(ref):
+        x = ros[i] if i < len(ros) else None
+        if x is None or not close(x, r, atol, rtol):
+            out.append(i)
     return out
 
 

@@ -246,7 +246,7 @@ class PolicyNode(Node):
     def status(self) -> dict:
         n = min(self.counts["actions"], LATENCY_WINDOW)
         lat = self._lat[:n] * 1e3
-        d = dict(self.counts)
+        d: dict[str, object] = dict(self.counts)
         if n:
             d["latency_ms"] = {f"p{q}": float(np.percentile(lat, q)) for q in (50, 95, 99)} | {"max": float(lat.max())}
         return d

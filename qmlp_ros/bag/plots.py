@@ -57,6 +57,7 @@ def write_plots(a: BagAnalysis, out_dir: Path | str) -> list[Path]:
 
     # --- latency histogram ----------------------------------------------------------------
     if a.latencies_ns.size:
+        assert a.latency_ms is not None  # analyze() sets it whenever there are latencies
         fig, ax = plt.subplots(figsize=(8, 4))
         ms = a.latencies_ns / MS
         ax.hist(ms, bins=min(100, max(10, ms.size // 20)), color="C0")

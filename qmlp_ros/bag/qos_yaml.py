@@ -83,6 +83,6 @@ def parse(value: str | list | None) -> list[dict[str, Any]]:
 
 def describe(profile: dict[str, Any]) -> str:
     """'reliable, transient_local' style one-line summary of a profile map."""
-    rel = {v: k for k, v in _NAMES["reliability"].items()}.get(profile.get("reliability"), "?")
-    dur = {v: k for k, v in _NAMES["durability"].items()}.get(profile.get("durability"), "?")
+    rel = {v: k for k, v in _NAMES["reliability"].items()}.get(profile.get("reliability", -1), "?")
+    dur = {v: k for k, v in _NAMES["durability"].items()}.get(profile.get("durability", -1), "?")
     return f"{rel}, {dur}"

@@ -49,7 +49,7 @@ def recover(bag: Path | str, out: Path | str | None = None, force: bool = False)
     if out is None and src.is_file():
         out = src.with_name(src.stem + "-recovered")
     in_place = out is None
-    dest = src if in_place else Path(out)
+    dest = src if out is None else Path(out)
     build = dest.parent / f".{dest.name}.recover-tmp"
     if build.exists():
         shutil.rmtree(build)

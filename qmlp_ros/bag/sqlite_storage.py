@@ -174,7 +174,10 @@ def iter_messages(files: list[Path], topics: list[str] | None = None, decode: bo
                             raise BagError(f"{f}: topic {row['name']} is serialized as "
                                            f"{row['serialization_format']!r}; only cdr is read")
                         sch = Schema(id=len(decoders) + 1, name=row["type"], encoding="ros2msg", data=text.encode())
-                        fn = decoders[row["type"]] = factory.decoder_for("cdr", sch)
+                        fn = factory.decoder_for("cdr", sch)
+                        if fn is None:
+                            raise BagError(f"{f}: topic {row['name']}: no CDR decoder for {row['type']}")
+                        decoders[row["type"]] = fn
                     payload = fn(payload)
                 yield BagMessage(row["name"], row["type"], int(stamp), int(stamp), 0, payload)
         except sqlite3.DatabaseError as e:

@@ -65,4 +65,4 @@ class DefaultsHelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.Argum
         no_default = action.default in (None, argparse.SUPPRESS) or action.default in ([], ())
         if "(default" in text or no_default:
             return text
-        return super()._get_help_string(action)
+        return super()._get_help_string(action) or text

@@ -46,13 +46,13 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_json({"policy": args.policy, "env": env, "seed": args.seed, "action_noise": args.action_noise,
                     "obs_noise": args.obs_noise, "returns": res.returns.tolist(),
-                    "lengths": [e.length for e in res.episodes], **res.to_dict()})
+                    "lengths": [ep.length for ep in res.episodes], **res.to_dict()})
         return 0
     noise = [f"action noise {args.action_noise:g}"] * bool(args.action_noise) + \
         [f"obs noise {args.obs_noise:g}"] * bool(args.obs_noise)
     print(f"{args.policy} on {env}" + (f" ({', '.join(noise)})" if noise else "") + f", seed {args.seed}:")
-    for e in res.episodes:
-        print(f"  episode {e.episode:>3} (seed {e.seed}): return {e.ret:10.2f}  length {e.length}")
+    for ep in res.episodes:
+        print(f"  episode {ep.episode:>3} (seed {ep.seed}): return {ep.ret:10.2f}  length {ep.length}")
     print(f"mean return {res.mean:.2f} +- {res.std:.2f} over {len(res.episodes)} episodes, "
           f"mean length {res.mean_length:.1f}")
     return 0

@@ -36,7 +36,12 @@ def config_keys_help() -> str:
     docs = field_docs(SweepConfig)
     lines = ["CONFIG keys (YAML):"]
     for f in dataclasses.fields(SweepConfig):
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            default = None
         if isinstance(default, tuple):
             default = list(default)
         lines.append(f"  {f.name:<8} {docs.get(f.name, '')} (default: {default})")
