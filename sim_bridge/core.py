@@ -183,6 +183,14 @@ class SimCore:
             return np.clip(a, self.low, self.high), True
         return a, False
 
+    def reject_if_bad(self, action) -> bool:
+        """True, and counted `rejected`, for an action `validate_action` would reject (wrong length,
+        NaN or Inf); for one that is never applied (the bridge: an answer to a terminal observation)."""
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        bad = a.shape[0] != self.info.act_dim or not np.all(np.isfinite(a))
+        self.counters.rejected += bad
+        return bool(bad)
+
     def step(self, action, *, tag=None, checked: bool = False) -> StepResult:
         """One env step with `action` (checked, delayed, action noise); raises ActionRejected.
 

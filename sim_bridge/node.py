@@ -44,6 +44,9 @@ period_error_ms {n, p50, p90, p99, max, within_1ms} (tick time minus its schedul
 ticks; within_1ms: the fraction of ticks at most 1 ms off).
 
 ## Stepping
+The rules below are `sim_bridge/stepper.py`'s (`Stepper`, fed with wall time and messages, no
+ROS; its docstring has them as tables, tests/test_stepper.py checks them); the node moves
+messages between DDS and it, steps the core and publishes.
 - start (both modes, unless wait_for_policy is false): wait until /qmlp/observation has a
   subscriber and /qmlp/action a publisher, so the first observations are not lost to DDS
   discovery; the clock does not start before.
@@ -128,39 +131,28 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 
 from . import topics as T
-from .core import ActionRejected, SimCore, episode_seed
+from .core import SimCore, episode_seed
 from .envs import EnvError
 from .joints import joint_reader
 from .params import FIELDS, BridgeConfig, EnvLimits, config_from_values, effective_latency, problems
-from .perturb import Bernoulli, Jitter, mujoco_model
+from .perturb import mujoco_model
 from .ros_process import Pump, RosArgsError, run_node
+from .stepper import NO_STAMP, Decision, Kind, Stepper, Verdict
 
 NODE_NAME = "sim_bridge"
 HOUSEKEEPING_S = 0.02
+"""wall seconds between services of the executor (services, parameters) inside the loop"""
 SPIN_S = 0.0015
 """realtime: the last 1.5 ms before a tick are busy-polled instead of slept (costs CPU, buys
 the schedule: sleeping wakes up to a few ms late on a busy 2-core machine)"""
-"""wall seconds between services of the executor (services, parameters) inside the loop"""
 STATUS_PERIOD_S = 1.0
-PERIOD_WINDOW = 2000
 LOG_THROTTLE_S = 1.0
 SETTLE_S = 0.2
 """lockstep start: wall seconds between seeing the policy's endpoints and the first observation"""
-NO_STAMP = -1
 
 
 class BridgeError(ValueError):
     """A bad env or parameter at start: the message says what and what to do."""
-
-
-class BridgeCounters:
-    """Counters of the node itself (SimCore counts steps, clipped and rejected)."""
-
-    __slots__ = ("episodes", "interrupted", "watchdog", "late", "missing", "dropped", "stale", "overruns")
-
-    def __init__(self) -> None:
-        for k in self.__slots__:
-            setattr(self, k, 0)
 
 
 def _stamp(msg_stamp, ns: int) -> None:
@@ -168,7 +160,12 @@ def _stamp(msg_stamp, ns: int) -> None:
 
 
 class BridgeNode(Node):
-    """The sim bridge; `run(executor)` is its loop (see the module docstring for the manual)."""
+    """The sim bridge; `run(executor)` is its loop (see the module docstring for the manual).
+
+    The stepping rules (which action is taken, stale, late, missing; the watchdog; the hold;
+    the realtime schedule) are `self.stepper`'s (sim_bridge/stepper.py); the node declares the
+    parameters, moves messages between DDS and the stepper, steps the core and publishes.
+    """
 
     def __init__(self, env_id: str, max_episode_steps: int = 0, **node_kwargs) -> None:
         super().__init__(NODE_NAME, **node_kwargs)
@@ -197,10 +194,9 @@ class BridgeNode(Node):
         bad = problems(self.cfg, self.limits)
         if bad:
             raise BridgeError("; ".join(bad))
-        self.drop = Bernoulli()
-        self.jitter = Jitter()
         self._seed_base, self._seed_index = self.cfg.seed, 0
         self._apply(self.cfg)
+        self.stepper = Stepper(self.core, self.limits.dt, self.cfg, time.monotonic())
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._on_parameters_set)
 
@@ -228,33 +224,19 @@ class BridgeNode(Node):
         self.msg_joints = JointState(name=list(self.joints.names))
         self.msg_clock = Clock()
 
-        # --- loop state ---------------------------------------------------------------------
-        self.n = BridgeCounters()
+        # --- run state (the stepping state is the stepper's) ----------------------------------
         self.t_ns = 0  # sim time of the latest message
         self.episode = -1
         self.episode_seed = 0
-        self.episode_start_ns = 0
-        self.obs_ns = NO_STAMP  # stamp of the observation the next step answers
-        self.obs_dropped = False
-        self.terminal_ns = NO_STAMP
-        self.answer = None  # lockstep: (action, clipped) answering obs_ns
-        self.latest = None  # realtime: (action, stamp, clipped) of the newest valid action
-        self.latest_new = False
-        self.held = (self.core.safe_action, NO_STAMP)
-        self.last_valid_wall = time.monotonic()
         self.paused = False
         self.steps_allowed = 0
         self.reset_pending = False
         self.stop_requested = False
         self.done = False
         self.executor_ref = None
-        self._schedule = None  # realtime: (t0, period, k)
-        self._next_tick = 0.0
-        self._period_err = np.zeros(PERIOD_WINDOW)
-        self._period_n = 0
         self._next_housekeeping = 0.0
         self._next_status = 0.0
-        self._status_steps, self._status_wall = 0, time.monotonic()
+        self._status_since = (0, time.monotonic())  # (core steps, wall) at the last published status
         self._started_wall = None  # when the first episode began
         self._perturb_json = None
 
@@ -302,53 +284,26 @@ class BridgeNode(Node):
         core.set_safe_action(cfg.safe_action or np.clip(np.zeros(self.limits.act_dim), core.low, core.high))
         core.set_dynamics(cfg.dynamics)
         core.perturb_seed = cfg.perturb_seed
-        self.drop.p = cfg.drop_prob
-        self.jitter.fraction = cfg.period_jitter
-        if old is None:
+        if old is None:  # at start: the stepper is made with cfg
             return
+        self.stepper.configure(cfg, time.monotonic())
         if cfg.seed != old.seed:
             self._seed_base, self._seed_index = cfg.seed, 0
-        if (cfg.mode, cfg.rate_factor) != (old.mode, old.rate_factor):
-            self._schedule = None
-            self.last_valid_wall = time.monotonic()
-        if cfg.mode == "lockstep" and old.mode == "realtime" and self.latest and self.latest[1] == self.obs_ns:
-            self.answer = (self.latest[0], self.latest[2])  # the current observation was answered already
         self._publish_perturbations()
 
     # --- callbacks: actions and services -----------------------------------------------------
     def _on_action(self, msg: JointState) -> None:
-        st = msg.header.stamp
-        ns = st.sec * 1_000_000_000 + st.nanosec
-        if ns == self.terminal_ns:
-            # an answer to a terminal observation: expected and never applied; bad content is
-            # still counted `rejected`, so that every bad message shows in bridge_status
-            if len(msg.effort) != self.limits.act_dim or not np.isfinite(msg.effort).all():
-                self.core.counters.rejected += 1
-            return
-        lockstep = self.cfg.mode == "lockstep"
-        if lockstep:
-            fresh = ns == self.obs_ns and self.answer is None
-        else:
-            fresh = self.episode_start_ns <= ns <= self.obs_ns and (self.latest is None or ns > self.latest[1])
-        if not fresh:
-            self.n.stale += 1
+        ns = T.stamp_to_ns(msg.header.stamp)
+        r = self.stepper.on_action(ns, msg.effort, time.monotonic())
+        if r.verdict is Verdict.STALE:
             self.get_logger().info(f"stale action (stamp {ns / 1e9:.3f} s; current observation "
-                                   f"{self.obs_ns / 1e9:.3f} s): ignored", throttle_duration_sec=LOG_THROTTLE_S)
-            return
-        try:
-            a, clipped = self.core.validate_action(msg.effort)
-        except ActionRejected as e:
+                                   f"{self.stepper.obs_ns / 1e9:.3f} s): ignored", throttle_duration_sec=LOG_THROTTLE_S)
+        elif r.verdict is Verdict.REJECTED:
             hint = " (actions go in JointState.effort)" if len(msg.effort) == 0 else ""
-            self.get_logger().warning(f"rejected action answering {ns / 1e9:.3f} s: {e}{hint}",
+            self.get_logger().warning(f"rejected action answering {ns / 1e9:.3f} s: {r.reason}{hint}",
                                       throttle_duration_sec=LOG_THROTTLE_S)
-            return
-        if clipped:
+        elif r.clipped:
             self.get_logger().info("action outside the bounds: clipped", throttle_duration_sec=LOG_THROTTLE_S)
-        self.last_valid_wall = time.monotonic()
-        if lockstep:
-            self.answer = (a, clipped)
-        else:
-            self.latest, self.latest_new = (a, ns, clipped), True
 
     def _on_reset(self, request, response):
         self.reset_pending = True
@@ -360,8 +315,7 @@ class BridgeNode(Node):
         self.paused = bool(request.data)
         self.steps_allowed = 0
         if not self.paused:
-            self._schedule = None
-            self.last_valid_wall = time.monotonic()
+            self.stepper.restart(time.monotonic())
         response.success = True
         response.message = f"{'paused' if self.paused else 'resumed'} at sim time {self.t_ns / 1e9:.3f} s"
         self._publish_status()
@@ -373,8 +327,7 @@ class BridgeNode(Node):
             response.message = "not paused: call /qmlp/pause with data=true first"
             return response
         self.steps_allowed += self.cfg.pause_step_count
-        self._schedule = None
-        self.last_valid_wall = time.monotonic()
+        self.stepper.restart(time.monotonic())
         response.success = True
         response.message = f"advancing {self.cfg.pause_step_count} step(s)"
         return response
@@ -447,35 +400,27 @@ class BridgeNode(Node):
             self._publish_status()
 
     def _lockstep_step(self) -> bool:
-        if self.obs_dropped:
-            return self._step(self.held[0], self.held[1], T.FLAG_DROPPED)
-        deadline = time.monotonic() + self.cfg.watchdog_timeout
-        while self.answer is None:
-            if self._interrupted():
-                return False
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return self._watchdog()
-            self.pump.pump(min(remaining, HOUSEKEEPING_S))
-            self._housekeeping()
-        a, clipped = self.answer
-        return self._step(a, self.obs_ns, T.FLAG_CLIPPED if clipped else 0)
-
-    def _watchdog(self) -> bool:
-        self.n.watchdog += 1
-        self.get_logger().warning(f"no valid action within {self.cfg.watchdog_timeout:g} s: safe action applied",
-                                  throttle_duration_sec=LOG_THROTTLE_S)
-        return self._step(self.core.safe_action, NO_STAMP, T.FLAG_WATCHDOG)
-
-    def _realtime_tick(self) -> bool:
-        now = time.monotonic()
-        if self._schedule is None:
-            period = self.limits.dt * self.cfg.rate_factor
-            self._schedule = [now, period, 1]
-            self._next_tick = now + period * (1 + self.jitter.offset())
+        st = self.stepper
+        st.start_wait(time.monotonic())
         while True:
             now = time.monotonic()
-            remaining = self._next_tick - now
+            d = st.lockstep_decision(now)
+            if d is not None and d.kind is not Kind.WATCHDOG:
+                break  # the answer (or a dropped observation's hold) steps at once
+            if self._interrupted():
+                return False  # a pause, reset or stop comes before the watchdog
+            if d is not None:
+                break
+            self.pump.pump(min(st.deadline - now, HOUSEKEEPING_S))
+            self._housekeeping()
+        return self._take(d)
+
+    def _realtime_tick(self) -> bool:
+        st = self.stepper
+        st.next_tick(time.monotonic())
+        while True:
+            now = time.monotonic()
+            remaining = st.due - now
             if remaining <= 0:
                 break
             if self._interrupted():
@@ -485,45 +430,28 @@ class BridgeNode(Node):
                 self._housekeeping()
             else:  # the last SPIN_S are polled: an OS timer wake-up can be a millisecond late
                 self.pump.pump(0)
-            if self._schedule is None:  # mode or rate_factor changed meanwhile: start over
+            if not st.scheduled:  # mode or rate_factor changed meanwhile: start over
                 return False
-        self._period_err[self._period_n % PERIOD_WINDOW] = now - self._next_tick
-        self._period_n += 1
-        # --- choose the action for this tick ------------------------------------------------
-        flags = T.FLAG_DROPPED if self.obs_dropped else 0
-        if now - self.last_valid_wall > self.cfg.watchdog_timeout:
-            stepped = self._watchdog()
-        elif self.latest_new:
-            a, ns, clipped = self.latest
-            self.latest_new = False
-            if ns != self.obs_ns:
-                self.n.late += 1
-                flags |= T.FLAG_LATE
-            stepped = self._step(a, ns, flags | (T.FLAG_CLIPPED if clipped else 0))
-        else:
-            self.n.missing += 1
-            stepped = self._step(self.held[0], self.held[1], flags | T.FLAG_LATE)
-        # --- schedule the next tick ------------------------------------------------------------
-        t0, period, k = self._schedule
-        k += 1
-        if time.monotonic() - (t0 + k * period) > period:
-            self.n.overruns += 1
-            t0, k = time.monotonic(), 1
-        self._schedule = [t0, period, k]
-        self._next_tick = t0 + period * (k + self.jitter.offset())
+        stepped = self._take(st.tick(now))
+        st.schedule_next(time.monotonic())
         return stepped
+
+    def _take(self, d: Decision) -> bool:
+        """Apply the stepper's decision: one env step."""
+        if d.kind is Kind.WATCHDOG:
+            self.get_logger().warning(f"no valid action within {self.cfg.watchdog_timeout:g} s: safe action applied",
+                                      throttle_duration_sec=LOG_THROTTLE_S)
+        self.stepper.commit(d)
+        return self._step(d.action, d.answers_ns, d.flags)
 
     # --- one env step and what it publishes ----------------------------------------------------
     def _step(self, action: np.ndarray, answers_ns: int, flags: int) -> bool:
-        self.held = (action, answers_ns)
         r = self.core.step(action, tag=(answers_ns, flags), checked=True)
         applied_ns, applied_flags = r.applied_tag if r.applied_tag is not None else (NO_STAMP, 0)
         self.t_ns += self.dt_ns
         ns = self.t_ns
         done = r.terminated or r.truncated
-        if done:
-            self.terminal_ns = ns
-        self._publish_observation(r.obs, ns)
+        self._publish_observation(r.obs, ns, terminal=done)
         m = self.msg_step
         _stamp(m.header.stamp, ns)
         m.position = [r.reward, float(r.terminated), float(r.truncated), float(self.episode),
@@ -536,13 +464,9 @@ class BridgeNode(Node):
             self._end_episode("terminated" if r.terminated else "truncated")
         return True
 
-    def _publish_observation(self, obs: np.ndarray, ns: int) -> None:
-        self.obs_ns = ns
-        self.answer = None
-        self.obs_dropped = self.drop.draw()
-        if self.obs_dropped:
-            self.n.dropped += 1
-            return
+    def _publish_observation(self, obs: np.ndarray, ns: int, terminal: bool = False) -> None:
+        if not self.stepper.observe(ns, terminal):
+            return  # dropped
         m = self.msg_obs
         _stamp(m.header.stamp, ns)
         m.position = obs
@@ -562,7 +486,6 @@ class BridgeNode(Node):
 
     def _begin_episode(self) -> None:
         if self.reset_pending and not self.core.done:
-            self.n.interrupted += 1
             self._end_episode("reset")
         self.reset_pending = False
         if self.done:
@@ -573,14 +496,9 @@ class BridgeNode(Node):
         self.episode_seed = self._next_seed()
         self._seed_index += 1
         obs = self.core.reset(seed=self.episode_seed)
-        self.drop.reseed(self.cfg.perturb_seed, self.episode_seed)
-        self.jitter.reseed(self.cfg.perturb_seed, self.episode_seed)
-        self.held = (self.core.safe_action, NO_STAMP)
-        self.latest, self.latest_new = None, False
-        self.last_valid_wall = time.monotonic()
-        self._schedule = None
         self.t_ns += self.dt_ns
-        ns = self.episode_start_ns = self.t_ns
+        ns = self.t_ns
+        self.stepper.begin_episode(ns, time.monotonic(), self.cfg.perturb_seed, self.episode_seed)
         self._publish_event({"event": "start", "episode": self.episode, "seed": self.episode_seed,
                              "stamp": ns / 1e9, "dynamics": self.core.scales.as_dict()})
         self._publish_perturbations()
@@ -594,10 +512,8 @@ class BridgeNode(Node):
                              "length": core.episode_length, "terminated": reason == "terminated",
                              "truncated": reason == "truncated", "reason": reason})
         core.done = True
-        if reason != "reset":
-            self.n.episodes += 1
-            if self.cfg.episodes and self.n.episodes >= self.cfg.episodes:
-                self.done = True
+        if self.stepper.end_episode(reason):
+            self.done = True
 
     def _publish_event(self, event: dict) -> None:
         self.pub_episode.publish(String(data=json.dumps(event)))
@@ -620,11 +536,12 @@ class BridgeNode(Node):
         self.pub_perturb.publish(String(data=json.dumps(d)))
 
     # --- status and exit ---------------------------------------------------------------------------
-    def status(self, state: str | None = None) -> dict:
-        c, n = self.core.counters, self.n
-        now = time.monotonic()
-        rate = (c.steps - self._status_steps) / max(now - self._status_wall, 1e-9)
-        self._status_steps, self._status_wall = c.steps, now
+    def status(self, state: str | None = None, now: float | None = None) -> dict:
+        """The /qmlp/bridge_status JSON (module docstring) at wall time `now`; changes nothing."""
+        c, n = self.core.counters, self.stepper.n
+        now = time.monotonic() if now is None else now
+        steps0, wall0 = self._status_since
+        rate = (c.steps - steps0) / max(now - wall0, 1e-9)
         if state is None:
             state = "done" if self.done else "paused" if self.paused else "running"
         d = {"state": state, "mode": self.cfg.mode, "sim_time": self.t_ns / 1e9, "episode": self.episode,
@@ -632,16 +549,16 @@ class BridgeNode(Node):
              "clipped": c.clipped, "watchdog": n.watchdog, "late": n.late, "missing": n.missing,
              "dropped": n.dropped, "stale": n.stale, "overruns": n.overruns, "steps_per_s": round(rate, 1),
              "elapsed_s": round(now - self._started_wall, 3) if self._started_wall else 0.0}
-        if self._period_n:
-            e = self._period_err[: min(self._period_n, PERIOD_WINDOW)] * 1e3
-            p50, p90, p99 = np.percentile(e, [50, 90, 99])
-            d["period_error_ms"] = {"n": int(e.size), "p50": round(float(p50), 3), "p90": round(float(p90), 3),
-                                    "p99": round(float(p99), 3), "max": round(float(e.max()), 3),
-                                    "within_1ms": round(float(np.mean(np.abs(e) <= 1.0)), 4)}
+        period_error = self.stepper.period_error_ms()
+        if period_error:
+            d["period_error_ms"] = period_error
         return d
 
     def _publish_status(self, state: str | None = None) -> None:
-        self.pub_status.publish(String(data=json.dumps(self.status(state))))
+        """Publish the status; its steps_per_s counts from the previous one."""
+        now = time.monotonic()
+        self.pub_status.publish(String(data=json.dumps(self.status(state, now))))
+        self._status_since = (self.core.counters.steps, now)
 
     def finish(self) -> None:
         """Publish the last status and give subscribers a moment to receive what was sent."""

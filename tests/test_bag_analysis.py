@@ -359,3 +359,26 @@ def _shift_rewards(rec, by):
 def _first_episode(rec):
     rec.steps = [s for s in rec.steps if s.episode == 0]
     return rec
+
+
+def test_stale_replays_the_bridges_rule_and_trusts_the_step_records():
+    """an.stale_actions is sim_bridge.stepper.Acceptance over recorder order; what a step applied was taken."""
+    def obs(log, k):
+        return an.Stamped(log, k * DT, (0.0,))
+
+    def step(log, k, applied):  # the step after observation k-1 (stamp k), applying `applied`'s answer
+        return an.StepRecord(log, k * DT, 0.0, False, False, 0, k - 1, None if applied is None else applied * DT,
+                             0, ())
+
+    observations = [obs(100, 1), obs(200, 2), obs(300, 3)]
+    steps = [step(200, 2, 1), step(300, 3, None)]
+    actions = [an.Stamped(205, 1 * DT, ()),  # applied by the step logged at 200: heard late, taken
+               an.Stamped(210, 1 * DT, ()),  # a second answer: stale
+               an.Stamped(310, 2 * DT, ()),  # after the watchdog step moved on to 3: stale
+               an.Stamped(320, 3 * DT, ()),  # the current observation's: taken
+               an.Stamped(330, 5 * DT, ())]  # answers no observation sent: stale
+    assert an.stale_actions(observations, actions, steps, "lockstep", {DT}) == 3
+    # realtime: 1 (late but applied), then 2 and 3 are newer: taken; 1 again and 5 (future): stale
+    actions = [an.Stamped(205, DT, ()), an.Stamped(310, 2 * DT, ()), an.Stamped(320, 3 * DT, ()),
+               an.Stamped(330, DT, ()), an.Stamped(340, 5 * DT, ())]
+    assert an.stale_actions(observations, actions, steps, "realtime", {DT}) == 2

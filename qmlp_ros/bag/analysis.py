@@ -24,9 +24,9 @@ policy status) are shown next to them, so a disagreement is visible.
 | policy_latency_ms | | `latency_ms` of the last `/qmlp/policy_status` (measured inside the policy node), if recorded |
 | pairing | unanswered | recorded observations without any action of that stamp, terminal observations excluded (the bridge waits for none) |
 | | orphans | actions whose stamp is no recorded observation's |
-| | stale | actions the bridge must have ignored, replaying its rule in recorder order (answers to terminal observations excluded). Lockstep: a second answer to one observation, or an answer received after the step taken while its observation was current (the watchdog moved on). Realtime: an answer not newer than the newest accepted before it, or older than the episode of the latest observation received |
+| | stale | actions the bridge must have ignored: its own rule, `sim_bridge.stepper.Acceptance`, replayed in recorder order (`stale_actions`; answers to the terminal observation are not stale). Lockstep: an answer to any observation but the current one (e.g. received after the step that the watchdog took while its observation was current), or a second answer to it. Realtime: an answer newer than the current observation, from before the episode, or not newer than the newest taken |
 | | lag_steps | histogram over applied steps of `step_lags` (see there); watchdog steps have no lag |
-| steps | late, watchdog, clipped, dropped | records with FLAG_LATE, FLAG_WATCHDOG, FLAG_CLIPPED, FLAG_DROPPED set |
+| steps | late, watchdog, clipped, dropped | records with FLAG_LATE, FLAG_WATCHDOG, FLAG_CLIPPED, FLAG_DROPPED set (set by the bridge's rules, `sim_bridge.stepper`: late = `is_late` or a missing action) |
 | loop | steps_per_s | (records - 1) / (last minus first `/qmlp/step` log time) |
 | jitter | | realtime only: intervals between successive `/qmlp/step` log times within an episode, minus the nominal period dt x rate_factor (run metadata; the median interval if rate_factor is not there); percentiles of the absolute error in ms and the fraction within 1 ms (inclusive) |
 | swaps | observation | where the new policy took over: its `since_stamp_ns`, as (episode, observation index; 0 = the reset observation, i = the one after step i) |
@@ -50,6 +50,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from sim_bridge import topics as T
+from sim_bridge.stepper import Acceptance, Verdict
 
 from .reader import BagError, iter_messages, read_run_metadata, read_summary
 
@@ -257,46 +258,53 @@ def pair_actions(observations: Sequence[Stamped], actions: Sequence[Stamped],
     return Pairing(first, latency, unanswered, orphans, duplicates)
 
 
-def stale_actions(pairing: Pairing, steps: Sequence[StepRecord], dt_ns: int | None,
-                  terminal_stamps: Collection[int]) -> int:
-    """Lockstep: actions the bridge ignored as stale, judged from recorder times (module table)."""
-    applied = {s.action_stamp_ns for s in steps if s.action_stamp_ns is not None}
-    step_log = {s.stamp_ns: s.log_ns for s in steps}
-    n = sum(1 for a in pairing.duplicates if a.stamp_ns not in terminal_stamps)
-    if dt_ns is None:
-        return n
-    for k, a in pairing.first_answer.items():
-        if k in applied:
-            continue
-        # the step taken while observation k was current (a terminal observation has none)
-        closed = step_log.get(k + dt_ns)
-        if closed is not None and a.log_ns > closed:
-            n += 1
-    return n
+def stale_actions(observations: Sequence[Stamped], actions: Sequence[Stamped], steps: Sequence[StepRecord],
+                  mode: str | None, episode_starts: Collection[int]) -> int:
+    """Actions the bridge ignored as stale: its own rule (sim_bridge.stepper.Acceptance) replayed in recorder order.
 
-
-def stale_actions_realtime(observations: Sequence[Stamped], actions: Sequence[Stamped],
-                           episode_starts: Collection[int], terminal_stamps: Collection[int]) -> int:
-    """Realtime: actions the bridge ignored as stale, replaying its acceptance rule in recorder order.
-
-    The bridge takes an action if it is newer than the newest it took, and not from before the
-    episode of the current observation; recorder reception order stands in for the bridge's.
+    The bridge's current observation at an action's arrival is taken to be the newest stamp the
+    recorder had by then, of an observation or a step record (a dropped observation has a step
+    record but no observation); an action answering a recorded observation that the recorder
+    heard after the action makes that observation current first, and the first action answering
+    an observation that a step record says was applied was taken, whatever the recorder's order.
+    Episodes begin at `episode_starts` (stamps of reset observations); terminal observations come
+    from the step records' terminated / truncated. Mode None (unknown) replays lockstep's rule.
     """
-    obs = sorted(observations, key=lambda o: o.log_ns)
-    obs_log = [o.log_ns for o in obs]
+    acc = Acceptance("realtime" if mode == "realtime" else "lockstep")
     starts = sorted(episode_starts)
-    newest, n = -1, 0
-    for a in sorted(actions, key=lambda a: a.log_ns):
-        if a.stamp_ns in terminal_stamps:
+    terminal = {s.stamp_ns for s in steps if s.terminated or s.truncated}
+    applied = {s.action_stamp_ns for s in steps if s.action_stamp_ns is not None}
+    observed = {o.stamp_ns for o in observations}
+    taken: set[int] = set()
+
+    def current(stamp_ns: int) -> None:
+        j = bisect.bisect_right(starts, stamp_ns) - 1
+        if j >= 0 and starts[j] > acc.episode_start_ns:
+            acc.begin_episode(starts[j])
+        if stamp_ns > acc.obs_ns:
+            acc.observation(stamp_ns, terminal=stamp_ns in terminal)
+
+    # (log time, order at equal times: what the bridge sent first, then what answers it)
+    events = sorted([(o.log_ns, 0, o.stamp_ns, False) for o in observations]
+                    + [(s.log_ns, 1, s.stamp_ns, False) for s in steps]
+                    + [(a.log_ns, 2, a.stamp_ns, True) for a in actions])
+    n = 0
+    for _, _, stamp, is_action in events:
+        if not is_action:
+            current(stamp)
             continue
-        i = bisect.bisect_right(obs_log, a.log_ns) - 1
-        current = obs[i].stamp_ns if i >= 0 else a.stamp_ns
-        j = bisect.bisect_right(starts, current) - 1
-        start = starts[j] if j >= 0 else -1
-        if a.stamp_ns <= newest or a.stamp_ns < start:
+        if stamp > acc.obs_ns and stamp in observed:
+            current(stamp)
+        verdict = acc.judge(stamp)
+        if verdict is Verdict.TAKEN:
+            acc.take(stamp)
+            taken.add(stamp)
+        elif verdict is Verdict.STALE and stamp in applied and stamp not in taken:
+            taken.add(stamp)  # the bridge took it before the step that applied it: the recorder heard it late
+            if acc.mode == "realtime" and (acc.newest_ns is None or stamp > acc.newest_ns):
+                acc.newest_ns = stamp
+        elif verdict is Verdict.STALE:
             n += 1
-        else:
-            newest = a.stamp_ns
     return n
 
 
@@ -487,8 +495,7 @@ def analyze_records(rec: RunRecords, bag: str = "") -> BagAnalysis:
                "unanswered": len(p.unanswered), "unanswered_stamps_ns": sorted(p.unanswered)[:20],
                "terminal_observations": len(terminal & {o.stamp_ns for o in rec.observations}),
                "orphans": len(p.orphans), "duplicates": len(p.duplicates),
-               "stale": stale_actions_realtime(rec.observations, rec.actions, starts, terminal)
-               if mode == "realtime" else stale_actions(p, steps, dt_ns, terminal),
+               "stale": stale_actions(rec.observations, rec.actions, steps, mode, starts),
                "lag_steps": {str(k): lag_hist[k] for k in sorted(lag_hist)}}
 
     # --- loop rate and jitter ---------------------------------------------------------------------
