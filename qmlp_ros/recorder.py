@@ -221,6 +221,8 @@ class Recorder:
         for idx, t in enumerate(self.topics):
             if t.sub is None:
                 continue
+            # the C handle's take_message (private rclpy API, as in sim_bridge.ros_process.Pump; pinned by
+            # tests/test_ros_process.py): raw CDR bytes and the message info, with no executor in between
             take, cls = t.sub.handle.take_message, t.msg_class
             while True:
                 r = take(cls, True)

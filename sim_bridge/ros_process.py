@@ -13,6 +13,9 @@ upgrade that changes it fails there, not in a closed loop):
   rclpy's executors rebuild a wait set of every entity and walk Python generators for each
   callback, which is most of the cost of a lockstep round trip; waiting on the loop's own
   subscriptions and taking every message that is ready is several times cheaper.
+- `Subscription.handle.take_message(msg_type, raw)` (the C handle's take; Pump here, and the
+  recorder's drain, raw=True): returns (message, info dict) or None, the message taken without
+  an executor's per-callback overhead.
 - `_rclpy.RCLError`, `_rclpy.RCLInvalidROSArgsError`, `_rclpy.UnknownROSArgsError`: what
   `rclpy.init` raises for bad `--ros-args`; rclpy exports no public names for them.
 Checked on rclpy 7.1.6 (Jazzy).

@@ -70,6 +70,25 @@ def test_ros_argv_puts_the_users_arguments_then_ours():
         "qmlp", "--ros-args", "-r", "__node:=p", "--ros-args", "-p", "policy:=/a"]
 
 
+@pytest.mark.parametrize("command", [["bridge"], ["policy-node"], ["swap", "p.safetensors"], ["record"]],
+                         ids=lambda c: c[0])
+def test_bad_ros_args_are_one_line_errors(command, tmp_path):
+    """Every ROS subcommand refuses bad ROS arguments alike: one line naming them, exit status 2."""
+    import subprocess
+    import sys
+
+    from sim_bridge.ros_process import child_env
+
+    argv = [sys.executable, "-m", "qmlp_ros", *command]
+    if command[0] == "record":
+        argv += ["--out", str(tmp_path / "bag")]
+    p = subprocess.run([*argv, "--ros-args", "-p"], capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                       env=child_env())
+    assert p.returncode == 2, p.stdout + p.stderr
+    assert f"qmlp {command[0]}: error: cannot start ROS with arguments '--ros-args -p" in p.stderr, p.stderr
+    assert "Traceback" not in p.stderr
+
+
 def _cli_errors():
     """(file, line, message parts) of every `CLIError(f"...")` with a formatted value in qmlp_ros/cli."""
     for path in sorted(CLI_DIR.glob("*.py")):

@@ -116,6 +116,8 @@ def test_pump_waits_takes_and_calls_back(node):
     data, info = taken
     assert isinstance(data, bytes) and len(data) > 4
     assert {"source_timestamp", "received_timestamp", "publication_sequence_number"} <= set(info)
+    assert raw.handle.take_message(String, True) is not None  # "two"
+    assert raw.handle.take_message(String, True) is None  # nothing left: None, not an exception
 
 
 # --- run_node: a real process ---------------------------------------------------------------
