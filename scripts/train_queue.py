@@ -80,11 +80,11 @@ def run(args: argparse.Namespace) -> int:
         while pending and len(running) < args.jobs:
             name, argv = pending.pop(0)
             cmd = [args.qmlp, "train"] + (resumable(argv) or argv)
-            log = open(state / f"{name}.log", "a")
-            log.write(f"\n== {time.strftime('%Y-%m-%d %H:%M:%S')} {shlex.join(cmd)}\n")
-            log.flush()
-            running[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                                             preexec_fn=lambda: os.nice(args.nice))
+            with open(state / f"{name}.log", "a") as log:  # the child keeps its own copy of the descriptor
+                log.write(f"\n== {time.strftime('%Y-%m-%d %H:%M:%S')} {shlex.join(cmd)}\n")
+                log.flush()
+                running[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                                                 preexec_fn=lambda: os.nice(args.nice))
             print(f"started {name} (pid {running[name].pid}): {shlex.join(cmd)}", flush=True)
             write_pids()
         time.sleep(5)
