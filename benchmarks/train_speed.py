@@ -82,7 +82,7 @@ def timed_window(marks: list[tuple[int, float, float]], warmup: int, steps: int)
 def worker_ours(a) -> dict:
     import tempfile
 
-    from training.loop import Trainer
+    from training.trainer import Trainer
 
     cfg = ours_config(a.algo, a.actor, a.warmup, a.steps, a.buffer, threads=a.threads)
 
@@ -105,11 +105,11 @@ def worker_ours(a) -> dict:
 def worker_batched(a) -> dict:
     import tempfile
 
-    from training.batched import BatchedTrainer
+    from training.trainer import Trainer
 
     cfg = ours_config(a.algo, a.actor, a.warmup, a.steps, a.buffer, a.threads)
 
-    class Timed(BatchedTrainer):
+    class Timed(Trainer):
         marks: list[tuple[int, float, float]] = []
 
         def _evaluate(self) -> None:
@@ -117,34 +117,39 @@ def worker_batched(a) -> dict:
 
     seeds = list(range(a.first_seed, a.first_seed + a.k))
     with tempfile.TemporaryDirectory() as d:
-        Timed(cfg, seeds, [Path(d) / f"s{s}" for s in seeds], log=lambda *x, **k: None).run()
+        Timed(cfg, [Path(d) / f"s{s}" for s in seeds], seeds, log=lambda *x, **k: None).run()
         per_seed = timed_window(Timed.marks, a.warmup, a.steps)
         return {"steps_per_s": per_seed["steps_per_s"] * a.k, "steps_per_cpu_s": per_seed["steps_per_cpu_s"] * a.k,
                 "per_seed": per_seed["steps_per_s"], "peak_rss_mb": peak_rss_mb()}
 
 
-def worker_sb3(a) -> dict:
+def sb3_model(algo: str, buffer: int, learning_starts: int, threads: int):
+    """SB3's TD3 or SAC with this project's hyperparameters (module docstring), MlpPolicy 256-256."""
     import warnings
 
     import gymnasium as gym
     import numpy as np
     import torch
     from stable_baselines3 import SAC, TD3
-    from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.noise import NormalActionNoise
 
-    torch.set_num_threads(a.sb3_threads)
+    torch.set_num_threads(threads)
     warnings.simplefilter("ignore")
     env = gym.make(ENV)
-    common = dict(learning_rate=3e-4, buffer_size=a.buffer, learning_starts=a.warmup, batch_size=100, tau=0.005,
+    common = dict(learning_rate=3e-4, buffer_size=buffer, learning_starts=learning_starts, batch_size=100, tau=0.005,
                   gamma=0.99, train_freq=1, gradient_steps=1, seed=0, verbose=0, device="cpu",
                   policy_kwargs=dict(net_arch=dict(pi=[256, 256], qf=[256, 256])))
-    if a.algo == "td3":
+    if algo == "td3":
         n = env.action_space.shape[0]
-        model = TD3("MlpPolicy", env, policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5,
-                    action_noise=NormalActionNoise(np.zeros(n), 0.1 * np.ones(n)), **common)
-    else:
-        model = SAC("MlpPolicy", env, ent_coef="auto_1.0", target_entropy="auto", **common)
+        return TD3("MlpPolicy", env, policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5,
+                   action_noise=NormalActionNoise(np.zeros(n), 0.1 * np.ones(n)), **common)
+    return SAC("MlpPolicy", env, ent_coef="auto_1.0", target_entropy="auto", **common)
+
+
+def worker_sb3(a) -> dict:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    model = sb3_model(a.algo, a.buffer, a.warmup, a.sb3_threads)
     marks: list[tuple[int, float, float]] = []
 
     class Mark(BaseCallback):
@@ -161,6 +166,17 @@ def worker_sb3(a) -> dict:
     return {**timed_window(marks, a.warmup, a.steps), "peak_rss_mb": peak_rss_mb()}
 
 
+def worker_sb3_learn(a) -> dict:
+    """The whole-process comparison's SB3 side: build the model and learn() `a.total` steps, nothing else."""
+    import tempfile
+
+    model = sb3_model(a.algo, a.buffer, RANDOM_STEPS, a.sb3_threads)
+    with tempfile.TemporaryDirectory() as logdir:
+        os.environ["SB3_LOGDIR"] = logdir
+        model.learn(total_timesteps=a.total)
+    return {"peak_rss_mb": peak_rss_mb()}
+
+
 def worker_alloc(a) -> dict:
     """Allocate and touch a full buffer of the given dims (as training.buffer lays it out)."""
     import numpy as np
@@ -173,7 +189,8 @@ def worker_alloc(a) -> dict:
     return {"bytes": b.rows.nbytes, "peak_rss_mb": peak_rss_mb(), "dtype": str(np.float32)}
 
 
-WORKERS = {"ours": worker_ours, "batched": worker_batched, "sb3": worker_sb3, "alloc": worker_alloc}
+WORKERS = {"ours": worker_ours, "batched": worker_batched, "sb3": worker_sb3, "sb3-learn": worker_sb3_learn,
+           "alloc": worker_alloc}
 
 
 # --- the driver ----------------------------------------------------------------------------
@@ -208,6 +225,90 @@ def med(xs: list[float]) -> float:
     return statistics.median(xs)
 
 
+# --- whole process: `qmlp train` as a user runs it, against SB3's learn() ------------------
+RANDOM_STEPS = 10_000
+"""qmlp train's default start_steps (uniform-random actions); SB3's learning_starts, so both collect alike"""
+
+
+def time_process(argv: list[str], cwd: Path, env: dict) -> tuple[float, float]:
+    """Wall seconds from start to exit of a command, and the CPU seconds (user + system) it used."""
+    import tempfile
+
+    with tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        p = subprocess.Popen(argv, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL)
+        _, status, ru = os.wait4(p.pid, 0)
+        wall = time.perf_counter() - t0
+        p.returncode = os.waitstatus_to_exitcode(status)
+        if p.returncode != 0:
+            err.seek(0)
+            raise RuntimeError(f"{' '.join(argv)} failed ({p.returncode}):\n{err.read()[-3000:].decode()}")
+    return wall, ru.ru_utime + ru.ru_stime
+
+
+def process_rate(side: str, algo: str, counts: tuple[int, int], code: Path, threads: int) -> dict:
+    """Marginal steps/s of a whole process between two step counts: (n2 - n1) / (T(n2) - T(n1)).
+
+    side 'ours': `python -m qmlp_ros train` at its defaults (1 torch thread, evaluations every
+    5,000 steps, checkpoints, log lines) from the checkout `code`, MLP actor 256-256; 'sb3':
+    SB3's learn() with the same hyperparameters, nothing else. Start-up (imports, env and
+    model construction) and the 10k random steps cost the same in both runs and cancel.
+    """
+    import tempfile
+
+    env = dict(os.environ, PYTHONPATH=str(code))
+    out = {}
+    for n in counts:
+        with tempfile.TemporaryDirectory() as d:
+            if side == "sb3":
+                argv = [sys.executable, __file__, "--worker", "sb3-learn", "--algo", algo, "--total", str(n),
+                        "--sb3-threads", str(threads)]
+            else:
+                argv = [sys.executable, "-m", "qmlp_ros", "train", "--env", ENV, "--algo", algo, "--actor", "mlp",
+                        "--steps", str(n), "--out", str(Path(d) / "run")]
+                if threads != 1:
+                    argv += ["--threads", str(threads)]
+            out[n] = time_process(argv, code, env)
+    (n1, (w1, c1)), (n2, (w2, c2)) = sorted(out.items())
+    return {"steps_per_s": (n2 - n1) / (w2 - w1), "steps_per_cpu_s": (n2 - n1) / (c2 - c1), "wall": [w1, w2]}
+
+
+def whole_process(a, algos: list[str]) -> None:
+    counts = tuple(int(x) for x in a.process_steps.split(","))
+    if len(counts) != 2 or not RANDOM_STEPS < counts[0] < counts[1]:
+        raise SystemExit(f"--process-steps: expected two step counts above {RANDOM_STEPS}, got {a.process_steps!r}")
+    sides = [("ours", ROOT)] + ([("baseline", Path(a.baseline_code).resolve())] if a.baseline_code else [])
+    sides.append(("sb3", ROOT))
+    print(f"\n## whole process: `qmlp train` at its defaults against SB3 learn(), {ENV}, MLP actor 256-256, "
+          f"{a.threads} torch thread(s); marginal rate between runs of {counts[0]:,} and {counts[1]:,} steps"
+          + (f"; baseline: qmlp train from {sides[1][1]}" if a.baseline_code else ""), flush=True)
+    rows: dict[tuple[str, str], list[dict]] = {}
+    for rep in range(a.process_repeats or a.repeats):
+        for algo in algos:
+            order = sides if rep % 2 == 0 else sides[::-1]
+            for side, code in order:
+                threads = (a.sb3_threads or a.threads) if side == "sb3" else a.threads
+                r = process_rate(side, algo, counts, code, threads)
+                rows.setdefault((algo, side), []).append(r)
+                print(f"  repeat {rep + 1}  {algo} {side:8s} {r['steps_per_s']:7.1f} steps/s  "
+                      f"{r['steps_per_cpu_s']:7.1f} steps/CPU-s  (runs: {r['wall'][0]:.1f} s, {r['wall'][1]:.1f} s)",
+                      flush=True)
+    names = [s for s, _ in sides]
+    print("| algo | " + " | ".join(f"{n} steps/s" for n in names) + " | ours / SB3 (ratio of medians) "
+          "| per-repeat ratios | ratio of steps/CPU-s |" + (" ours / baseline |" if a.baseline_code else ""))
+    print("|---" * (len(names) + 4 + bool(a.baseline_code)) + "|")
+    for algo in algos:
+        m = {n: med([r["steps_per_s"] for r in rows[(algo, n)]]) for n in names}
+        mc = {n: med([r["steps_per_cpu_s"] for r in rows[(algo, n)]]) for n in names}
+        per = [o["steps_per_s"] / b["steps_per_s"] for o, b in zip(rows[(algo, "ours")], rows[(algo, "sb3")],
+                                                                      strict=True)]
+        line = (f"| {algo} | " + " | ".join(f"{m[n]:.1f}" for n in names) + f" | {m['ours'] / m['sb3']:.2f}x | "
+                + ", ".join(f"{x:.2f}" for x in per) + f" | {mc['ours'] / mc['sb3']:.2f}x |")
+        if a.baseline_code:
+            line += f" {m['ours'] / m['baseline']:.2f}x |"
+        print(line, flush=True)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=5000, help="timed env steps after the warm-up (multiple of 1000)")
@@ -221,6 +322,13 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads of both sides in the comparison with SB3 (seed-batched runs: 1 per process)")
     ap.add_argument("--sb3-threads", type=int, default=None, help="torch threads of the SB3 runs (default: --threads)")
+    ap.add_argument("--no-window", action="store_true", help="skip the in-process comparison (timed window)")
+    ap.add_argument("--process-steps", default="11000,16000",
+                    help="the whole-process comparison's two step counts, both past the 10k random steps "
+                    "(0: skip it)")
+    ap.add_argument("--process-repeats", type=int, default=None, help="repeats of it (default: --repeats)")
+    ap.add_argument("--baseline-code", metavar="DIR",
+                    help="also time `qmlp train` from this checkout (e.g. an older commit) in the whole-process runs")
     # worker arguments
     ap.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
     ap.add_argument("--algo", default="td3", help=argparse.SUPPRESS)
@@ -231,6 +339,7 @@ def main() -> int:
     ap.add_argument("--fill-buffer", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--obs-dim", type=int, default=17, help=argparse.SUPPRESS)
     ap.add_argument("--act-dim", type=int, default=6, help=argparse.SUPPRESS)
+    ap.add_argument("--total", type=int, default=0, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.worker:
         print(json.dumps(WORKERS[a.worker](a)))
@@ -243,36 +352,40 @@ def main() -> int:
           f"load average at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, {os.cpu_count()} CPUs, "
           f"torch threads: ours {a.threads}, SB3 {a.sb3_threads or a.threads}", flush=True)
     algos = a.algos.split(",")
-    rows: dict[str, list[dict]] = {}
     common = dict(warmup=a.warmup, steps=a.steps)
-    for rep in range(a.repeats):
-        for algo in algos:
-            order = [("ours", "mlp"), ("sb3", "mlp")] + ([] if a.no_qmlp else [("ours", "qmlp")])
-            if rep % 2:
-                order.reverse()
-            for kind, actor in order:
-                key = f"{algo} {kind} {actor}"
-                extra = {"sb3_threads": a.sb3_threads or a.threads} if kind == "sb3" else {"threads": a.threads}
-                r = run_one(kind, algo=algo, actor=actor, **common, **extra)
-                rows.setdefault(key, []).append(r)
-                print(f"  repeat {rep + 1}  {key:18s} {r['steps_per_s']:7.1f} steps/s  "
-                      f"{r['steps_per_cpu_s']:7.1f} steps/CPU-s  peak RSS {r['peak_rss_mb']:6.0f} MB", flush=True)
+    if not a.no_window:
+        rows: dict[str, list[dict]] = {}
+        for rep in range(a.repeats):
+            for algo in algos:
+                order = [("ours", "mlp"), ("sb3", "mlp")] + ([] if a.no_qmlp else [("ours", "qmlp")])
+                if rep % 2:
+                    order.reverse()
+                for kind, actor in order:
+                    key = f"{algo} {kind} {actor}"
+                    extra = {"sb3_threads": a.sb3_threads or a.threads} if kind == "sb3" else {"threads": a.threads}
+                    r = run_one(kind, algo=algo, actor=actor, **common, **extra)
+                    rows.setdefault(key, []).append(r)
+                    print(f"  repeat {rep + 1}  {key:18s} {r['steps_per_s']:7.1f} steps/s  "
+                          f"{r['steps_per_cpu_s']:7.1f} steps/CPU-s  peak RSS {r['peak_rss_mb']:6.0f} MB", flush=True)
 
-    print("\n## this project vs Stable-Baselines3 (medians; ratio of medians; steps/CPU-s: per second of the "
-          "process's own CPU time)")
-    print("| algo | actor | this project steps/s | SB3 (MLP) steps/s | ratio | ratio of steps/CPU-s "
-          "| peak RSS ours / SB3 (MB) |")
-    print("|---|---|---|---|---|---|---|")
-    for algo in algos:
-        sb3_rows = rows[f"{algo} sb3 mlp"]
-        sb3, sb3_cpu = med([r["steps_per_s"] for r in sb3_rows]), med([r["steps_per_cpu_s"] for r in sb3_rows])
-        sb3_rss = med([r["peak_rss_mb"] for r in sb3_rows])
-        for actor in ["mlp"] + ([] if a.no_qmlp else ["qmlp"]):
-            ours_rows = rows[f"{algo} ours {actor}"]
-            ours, cpu = med([r["steps_per_s"] for r in ours_rows]), med([r["steps_per_cpu_s"] for r in ours_rows])
-            rss = med([r["peak_rss_mb"] for r in ours_rows])
-            print(f"| {algo} | {actor} | {ours:.1f} | {sb3:.1f} | {ours / sb3:.2f}x | {cpu / sb3_cpu:.2f}x "
-                  f"| {rss:.0f} / {sb3_rss:.0f} |")
+        print("\n## this project vs Stable-Baselines3 (medians; ratio of medians; steps/CPU-s: per second of the "
+              "process's own CPU time)")
+        print("| algo | actor | this project steps/s | SB3 (MLP) steps/s | ratio | ratio of steps/CPU-s "
+              "| peak RSS ours / SB3 (MB) |")
+        print("|---|---|---|---|---|---|---|")
+        for algo in algos:
+            sb3_rows = rows[f"{algo} sb3 mlp"]
+            sb3, sb3_cpu = med([r["steps_per_s"] for r in sb3_rows]), med([r["steps_per_cpu_s"] for r in sb3_rows])
+            sb3_rss = med([r["peak_rss_mb"] for r in sb3_rows])
+            for actor in ["mlp"] + ([] if a.no_qmlp else ["qmlp"]):
+                ours_rows = rows[f"{algo} ours {actor}"]
+                ours, cpu = med([r["steps_per_s"] for r in ours_rows]), med([r["steps_per_cpu_s"] for r in ours_rows])
+                rss = med([r["peak_rss_mb"] for r in ours_rows])
+                print(f"| {algo} | {actor} | {ours:.1f} | {sb3:.1f} | {ours / sb3:.2f}x | {cpu / sb3_cpu:.2f}x "
+                      f"| {rss:.0f} / {sb3_rss:.0f} |")
+
+    if a.process_steps != "0":
+        whole_process(a, algos)
 
     if a.seeds:
         K = a.seeds

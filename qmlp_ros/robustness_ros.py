@@ -98,11 +98,6 @@ def levels_for(kinds: Iterable[str], n_levels: int | None = None) -> dict[str, t
     return out
 
 
-def run_name(r: Run) -> str:
-    env, algo, actor = r.key
-    return f"{env}-{algo}-{actor}-s{r.seed}"
-
-
 def plan(runs: list[Run], levels: dict[str, tuple[float, ...]], root: Path) -> list[Cell]:
     """Snapshot each run's best policy under root/policies/ and list its cells (unperturbed first)."""
     cells = []
@@ -111,7 +106,7 @@ def plan(runs: list[Run], levels: dict[str, tuple[float, ...]], root: Path) -> l
         best = r.path / "best.safetensors"
         if not best.is_file():
             raise RunDirError(f"{r.path}: no best.safetensors (the run has not evaluated yet)")
-        name = run_name(r)
+        name = r.name
         snap = root / "policies" / f"{name}.safetensors"
         shutil.copyfile(best, snap)
         env, algo, actor = r.key

@@ -12,10 +12,9 @@ import json
 import pytest
 
 from policies.policy_file import load_policy
-from training.batched import parse_seeds, seed_dirs, train_seeds
 from training.config import TrainConfig
-from training.loop import train
 from training.progress import read_progress
+from training.trainer import parse_seeds, seed_dirs, train, train_seeds
 
 # Pendulum episodes are all 200 steps, so every seed's checkpoints fall on the same steps.
 TINY = TrainConfig(env="Pendulum-v1", algo="td3", actor="qmlp", steps=400, start_steps=100, batch_size=32,

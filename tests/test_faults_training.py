@@ -24,8 +24,8 @@ from tests.train_helpers import last_eval_step, progress_table
 from tests.train_helpers import train_child as start
 from training.buffer import ReplayBuffer
 from training.config import TrainConfig
-from training.loop import train
 from training.progress import read_progress
+from training.trainer import train
 
 OBS, ACT = 3, 1
 

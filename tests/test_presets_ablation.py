@@ -8,6 +8,7 @@ import pytest
 
 from policies.presets import ABLATION_ENVS, ablation_preset, env_family, paper_preset
 from qmlp_ros.cli.main import build_parser
+from qmlp_ros.cli.sweep_cmd import train_command
 from qmlp_ros.cli.train_cmd import resolve_config
 from training.sweep import SweepConfigError, load_sweep_config, plan, run_specs, sweep_config_from_dict
 
@@ -55,12 +56,15 @@ def test_ablation_sweep_config_is_the_papers_ablation():
     assert tuple(env_family(e) for e in cfg.envs) == ABLATION_ENVS
     assert set(cfg.actors) == {"mlp", "qmlp", "lmlp", "lqmlp"} and cfg.seeds == (0, 1, 2, 3, 4)
     assert len(specs) == 3 * 4 * 5
-    # every run's command, as `qmlp train` parses it, is the ablation's actor (what the sweep really runs)
+    # every run's config (what the sweep runs) is the ablation's actor, and is what `qmlp train` makes
+    # of the command the sweep shows for that run
     parser = build_parser()
     for p in plan(cfg, "/nonexistent/sweep"):
-        assert p.status == "new" and p.args[:3] == ["train", "--preset", "ablation"]
-        t = resolve_config(parser.parse_args(p.args))
-        assert (t.hidden, t.kappa, t.init) == EXPECTED[p.spec.actor], p.spec.name
+        assert p.status == "new" and p.config is not None
+        assert (p.config.hidden, p.config.kappa, p.config.init) == EXPECTED[p.spec.actor], p.spec.name
+        args = train_command(cfg, p)
+        assert args[:3] == ["train", "--preset", "ablation"]
+        assert resolve_config(parser.parse_args(args)) == p.config
 
 
 def test_sweep_rejects_an_unknown_preset():

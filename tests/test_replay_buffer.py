@@ -13,8 +13,8 @@ import torch
 
 from training.buffer import ReplayBuffer
 from training.config import TrainConfig
-from training.loop import train
 from training.progress import read_progress
+from training.trainer import train
 
 OBS, ACT = 2, 1
 

@@ -38,7 +38,7 @@ def decent_policy(tmp_path_factory) -> tuple[Path, str, int]:
             shutil.copyfile(p, dst)  # a training run may rewrite best.safetensors meanwhile
             return dst, "HalfCheetah-v5", 200
     from training.config import TrainConfig
-    from training.loop import train
+    from training.trainer import train
 
     cfg = TrainConfig(env="Pendulum-v1", algo="td3", actor="qmlp", steps=4000, start_steps=1000, batch_size=64,
                       hidden=32, critic_hidden=64, eval_every=2000, eval_episodes=1, checkpoint_every=4000,

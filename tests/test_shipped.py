@@ -49,7 +49,7 @@ def test_shipped_command_is_the_one_that_made_it(path):
     args = build_parser().parse_args(argv[1:])
     card = load_policy(path).card
     assert (args.env, args.algo, args.actor) == (card.env_id, card.spec.algo, card.spec.kind)
-    from training.batched import parse_seeds
+    from training.trainer import parse_seeds
 
     seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
     assert card.seed in seeds and card.train_steps <= args.steps

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
+from tests.oracles.reference import ReferenceSAC, ReferenceTD3
 from training.buffer import Batch
 from training.config import TrainConfig
-from training.loop import actor_spec, make_agent
-from training.reference import ReferenceSAC, ReferenceTD3
+from training.trainer import actor_spec, make_agent
 
 OBS, ACT = 17, 6
 LOW, HIGH = -np.ones(ACT, np.float32), np.ones(ACT, np.float32) * 2  # offset != 0, scale != 1

@@ -48,13 +48,16 @@ def deterministic_cells(progress: Path) -> tuple[list[str], list[list[str]]]:
     return header, [[r[i] for i in keep] for r in rows[1:]]
 
 
+TRAINER_CARD = ("env_id", "spec", "action_low", "action_high", "init", "seed", "train_steps", "eval_return")
+"""the card fields the trainer decides (not the file format's: its version, the time, package versions)"""
+
+
 def weights_and_card(policy: Path) -> dict:
-    """A policy file's weights hash and card, less the time it was written."""
+    """A policy file's weights hash and the card fields the trainer wrote."""
     raw = policy.read_bytes()
     meta = json.loads(raw[8 : 8 + struct.unpack("<Q", raw[:8])[0]])["__metadata__"]
     card = json.loads(meta["card"])
-    card.pop("created")
-    return {"weights_sha256": meta["weights_sha256"], "card": card}
+    return {"weights_sha256": meta["weights_sha256"], **{k: card[k] for k in TRAINER_CARD}}
 
 
 def assert_same_run(got: Path, want: Path, *, config: bool = True) -> None:

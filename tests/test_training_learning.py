@@ -12,8 +12,8 @@ import pytest
 
 from training.config import TrainConfig
 from training.evaluate import evaluate_policy_file
-from training.loop import train
 from training.progress import read_progress
+from training.trainer import train
 
 THRESHOLD = -400.0
 

@@ -19,7 +19,7 @@ from tests.train_helpers import last_eval_step
 from tests.train_helpers import progress_table as table
 from tests.train_helpers import train_child as child
 from training.config import TrainConfig
-from training.loop import train
+from training.trainer import train
 
 # Evaluations every 100 steps, mid-episode too (Pendulum episodes are 200 steps); checkpoints at
 # episode ends after every 200 steps: evaluations past the last checkpoint exist when it is killed.

@@ -12,8 +12,8 @@ import pytest
 from policies.arch import ACTOR_KINDS
 from policies.policy_file import load_policy
 from training.config import TrainConfig
-from training.loop import train
 from training.progress import read_progress
+from training.trainer import train
 
 TINY = dict(env="Pendulum-v1", steps=300, start_steps=100, batch_size=32, hidden=16, critic_hidden=32,
             eval_every=150, eval_episodes=1, checkpoint_every=150, buffer_size=10_000)

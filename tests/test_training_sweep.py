@@ -8,7 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from qmlp_ros.cli.main import main
+from policies.presets import paper_preset
+from qmlp_ros.cli.main import build_parser, main
+from qmlp_ros.cli.sweep_cmd import train_command
+from qmlp_ros.cli.train_cmd import resolve_config
 from training.progress import read_progress
 from training.sweep import (
     SweepConfigError,
@@ -34,8 +37,10 @@ def test_paper_full_config_is_the_paper_protocol():
                                       "BipedalWalker-v3"}
     assert {s.seed for s in specs} == {0, 1, 2, 3, 4} and {s.actor for s in specs} == {"mlp", "qmlp"}
     p = plan(cfg, "/nonexistent/sweep")[0]
-    assert p.status == "new" and p.args[:3] == ["train", "--preset", "paper"]
-    assert "--eval-every" in p.args and "5000" in p.args
+    assert p.status == "new" and p.config is not None and p.config.eval_every == 5000
+    args = train_command(cfg, p)
+    assert args[:3] == ["train", "--preset", "paper"] and "--eval-every" in args and "5000" in args
+    assert resolve_config(build_parser().parse_args(args)) == p.config  # what `qmlp train` makes of it
 
 
 @pytest.mark.parametrize("name, env, algo", [("repro-halfcheetah-td3.yaml", "HalfCheetah-v5", "td3"),
@@ -46,7 +51,9 @@ def test_reproduction_row_configs_match_the_runs_behind_reproduction_md(name, en
     specs = run_specs(cfg)
     assert {(s.env, s.algo) for s in specs} == {(env, algo)} and cfg.steps == 300_000
     assert {s.seed for s in specs} == {0, 1, 2} and {s.actor for s in specs} == {"mlp", "qmlp"}
-    assert plan(cfg, "/nonexistent/sweep")[0].args[:3] == ["train", "--preset", "paper"]
+    p = plan(cfg, "/nonexistent/sweep")[0]
+    assert train_command(cfg, p)[:3] == ["train", "--preset", "paper"]
+    assert (p.config.hidden, p.config.kappa, p.config.init) == paper_preset(env, algo, p.spec.actor)  # Table V
 
 
 @pytest.mark.parametrize("bad, msg", [

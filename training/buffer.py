@@ -104,7 +104,7 @@ class ReplayBuffer:
             a, b = start % self.capacity, (end - 1) % self.capacity + 1
             tmp = folder / f".seg-{start:012d}-{end:012d}.tmp.npz"
             with atomic_open(folder / f"seg-{start:012d}-{end:012d}.npz", tmp) as f:
-                np.savez(f, **{name: v[k, a:b] for name, v in self.np.items()})
+                np.savez(f, **{name: v[k, a:b] for name, v in self.np.items()})  # type: ignore[arg-type]
             start = end
         self.saved[k] = self.total
         for seg in folder.glob("seg-*.npz"):
@@ -137,9 +137,9 @@ class ReplayBuffer:
                     a = first % self.capacity  # a segment never wraps, so neither does its slice
                     self.np[k][kk, a : a + last - first] = z[k][first - s : last - s]
             covered[first - lo : last - lo] = True
-        covered = int(covered.sum())
-        if covered != total - lo:
-            raise FileNotFoundError(f"{folder}: replay segments cover {covered} of the {total - lo} transitions "
+        n_covered = int(covered.sum())
+        if n_covered != total - lo:
+            raise FileNotFoundError(f"{folder}: replay segments cover {n_covered} of the {total - lo} transitions "
                                     "the checkpoint needs; the run directory is incomplete")
 
 

@@ -5,6 +5,8 @@ Defaults are the paper's hyperparameters (paper appendix; the authors' TD3/SAC s
 
 from __future__ import annotations
 
+import types
+import typing
 from dataclasses import dataclass, replace
 
 
@@ -94,3 +96,35 @@ class TrainConfig:
         if not 0 <= self.gamma <= 1:
             raise ValueError(f"--gamma must be in [0, 1], got {self.gamma}")
         return self
+
+
+def preset_settings(preset: str | None, env: str, algo: str, actor: str) -> dict:
+    """The TrainConfig fields a preset sets (hidden, kappa, init; policies.presets.PRESETS: 'paper' is the
+    paper's Table V, 'ablation' its ablation study); None sets none. Raises ValueError for an unknown
+    preset or an env it has no settings for."""
+    if preset is None:
+        return {}
+    from policies.presets import PRESETS
+
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be {' or '.join(map(repr, PRESETS))} or none, got {preset!r}")
+    hidden, kappa, init = PRESETS[preset](env, algo, actor)
+    return {"hidden": hidden, "kappa": kappa, "init": init}
+
+
+def typed_settings(values: dict) -> dict:
+    """TrainConfig settings given as plain values (a YAML sweep config), each made the type of its field,
+    as `qmlp train`'s flag of that field parses it (`kappa: 1` is 1.0); None stays None (not given).
+    Raises ValueError naming the field of a value that its type cannot take."""
+    hints = typing.get_type_hints(TrainConfig)
+    out = {}
+    for name, v in values.items():
+        tp = hints[name]
+        if typing.get_origin(tp) in (typing.Union, types.UnionType):  # X | None
+            tp = next(a for a in typing.get_args(tp) if a is not type(None))
+        try:
+            out[name] = None if v is None else tp(str(v))
+        except ValueError:
+            raise ValueError(f"--{name.replace('_', '-')}: expected {tp.__name__}, got {v!r}") from None
+    return out
+

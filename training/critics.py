@@ -1,4 +1,4 @@
-"""The fast path's shared mechanics: flat parameters, stacked critics by hand, Adam, Polyak.
+"""The critics of the fast path: stacked twin critics with forward and backward by hand.
 
 Critic networks are never quadratic (paper): two ReLU layers of `hidden` units, input
 (obs, action), output Q. All critics of a run (the twin critics, and for seed-batched
@@ -6,12 +6,9 @@ training the twins of every seed: 2K critics, seed-major) are one stacked networ
 layer is one batched matmul. Its forward and backward are written out by hand: the three
 layers' backward is nine batched matmuls and a few reductions, with none of autograd's
 per-op bookkeeping (measured: see benchmarks/README.md). The mathematics is that of
-independent nn.Linear critics; `training.reference` holds that plain version and a test
-compares the two parameter by parameter.
-
-Every network's parameters live in one flat float32 tensor (`FlatParams`), with its
-gradient in another: Adam and the Polyak update are then one fused kernel each, over all
-parameters at once.
+independent nn.Linear critics; tests/oracles/reference.py holds that plain version and a
+test compares the two parameter by parameter. Their parameters are one
+`training.optim.FlatParams`, so Adam and Polyak are one kernel each over all of them.
 """
 
 from __future__ import annotations
@@ -21,77 +18,7 @@ import math
 import torch
 from torch import Tensor
 
-
-class FlatParams:
-    """Named tensors that are views into one flat `data` tensor, with a flat `grad` beside it.
-
-    `p[name]` is the parameter (a view of `data`); `g[name]` its gradient (a view of `grad`),
-    which the hand-written backward passes write in full (out=), so it is never zeroed.
-    """
-
-    def __init__(self, shapes: dict[str, tuple[int, ...]], per_seed: int = 1) -> None:
-        self.shapes = dict(shapes)
-        self.per_seed = per_seed
-        """entries of the leading dimension per seed (2 for the twin critics)"""
-        total = sum(math.prod(s) for s in self.shapes.values())
-        self.data = torch.zeros(total)
-        self.grad = torch.zeros(total)
-        self.p: dict[str, Tensor] = {}
-        self.g: dict[str, Tensor] = {}
-        o = 0
-        for name, shape in self.shapes.items():
-            n = math.prod(shape)
-            self.p[name] = self.data[o : o + n].view(shape)
-            self.g[name] = self.grad[o : o + n].view(shape)
-            o += n
-
-    def views_of(self, flat: Tensor) -> dict[str, Tensor]:
-        """Named views of any flat tensor laid out like `data` (e.g. Adam's moments)."""
-        out, o = {}, 0
-        for name, shape in self.shapes.items():
-            n = math.prod(shape)
-            out[name] = flat[o : o + n].view(shape)
-            o += n
-        return out
-
-    def clone(self) -> FlatParams:
-        c = FlatParams(self.shapes, self.per_seed)
-        c.data.copy_(self.data)
-        return c
-
-
-class Adam:
-    """torch.optim.Adam's update rule (no weight decay, no amsgrad) on one flat tensor.
-
-    One call of torch's fused CPU Adam kernel per step, without torch.optim's per-step
-    Python (param groups, hooks, state lookups): the optimizer that costs 1 kernel, not 20 ops.
-    """
-
-    def __init__(self, flat: FlatParams, lr: float, betas: tuple[float, float] = (0.9, 0.999),
-                 eps: float = 1e-8) -> None:
-        self.flat, self.lr, self.betas, self.eps = flat, lr, betas, eps
-        self.exp_avg = torch.zeros_like(flat.data)
-        self.exp_avg_sq = torch.zeros_like(flat.data)
-        self.step_t = torch.zeros(())
-
-    def step(self) -> None:
-        self.step_t += 1
-        torch._fused_adam_([self.flat.data], [self.flat.grad], [self.exp_avg], [self.exp_avg_sq], [],
-                           [self.step_t], amsgrad=False, lr=self.lr, beta1=self.betas[0], beta2=self.betas[1],
-                           weight_decay=0.0, eps=self.eps, maximize=False)
-
-    def state_dict(self) -> dict:
-        return {"step": self.step_t.clone(), "exp_avg": self.exp_avg.clone(), "exp_avg_sq": self.exp_avg_sq.clone()}
-
-    def load_state_dict(self, d: dict) -> None:
-        self.step_t.copy_(d["step"])
-        self.exp_avg.copy_(d["exp_avg"])
-        self.exp_avg_sq.copy_(d["exp_avg_sq"])
-
-
-def polyak_update(target: FlatParams, source: FlatParams, tau: float) -> None:
-    """target <- (1 - tau) target + tau source, all parameters in one kernel."""
-    target.data.lerp_(source.data, tau)
+from .optim import FlatParams
 
 
 def critic_init(obs_dim: int, act_dim: int, hidden: int, init: str) -> list[tuple[Tensor, Tensor]]:

@@ -1,8 +1,8 @@
 """Reading finished or running training runs from their directories, and grouping them.
 
-A run directory is what `qmlp train` writes (see training.loop): config.json, progress.csv,
+A run directory is what `qmlp train` writes (see training.trainer): config.json, progress.csv,
 best.safetensors, ... . A directory without config.json that holds run directories (a sweep's
-output root) stands for all of them.
+output root) stands for all of them. Its default name is `run_dir_name`'s.
 """
 
 from __future__ import annotations
@@ -22,6 +22,11 @@ ACTOR_SETTINGS = ("hidden", "kappa", "n_f", "init")
 """config fields that change an actor of one kind; seeds of one group should agree on them"""
 
 
+def run_dir_name(env: str, algo: str, actor: str, seed: int) -> str:
+    """<env>-<algo>-<actor>-s<seed>: the name of a run's directory wherever one is made or looked for."""
+    return f"{env}-{algo}-{actor}-s{seed}"
+
+
 class RunDirError(ValueError):
     """A directory that is not a usable run; the message names it and says what to do."""
 
@@ -39,6 +44,11 @@ class Run:
     @property
     def seed(self) -> int:
         return int(self.config["seed"])
+
+    @property
+    def name(self) -> str:
+        """The run's directory name by the convention (run_dir_name), whatever its directory is called."""
+        return run_dir_name(*self.key, self.seed)
 
     def curve(self) -> Curve:
         """The run's evaluation curve from progress.csv (rows so far, for a running run)."""

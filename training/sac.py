@@ -2,8 +2,8 @@
 
 The update reads top to bottom: critic, actor, temperature, targets (the order of the
 authors' SAC code). Like TD3 it runs K seeds at once (K = 1 for a single run), each with its
-own networks, log_alpha and torch.Generator. The same mathematics as
-`training.reference.ReferenceSAC`, which a test checks parameter by parameter.
+own networks, log_alpha and torch.Generator. The same mathematics as the plain ReferenceSAC of
+tests/oracles/reference.py, which a test checks parameter by parameter.
 """
 
 from __future__ import annotations
@@ -19,7 +19,8 @@ from policies.networks import LOG_STD_MAX, LOG_STD_MIN
 
 from .buffer import Batch
 from .config import TrainConfig
-from .critics import Adam, FlatParams, StackedCritics, critic_input, polyak_update
+from .critics import StackedCritics, critic_input
+from .optim import Adam, FlatParams, polyak_update
 from .stacked import StackedAgent
 
 Q = StackedCritics
@@ -72,6 +73,7 @@ class SAC(StackedAgent):
         is_min = (q == q_min).float()  # amin's gradient: shared evenly between tied critics
         dq = is_min.div_(is_min.sum(1, keepdim=True)).mul_(-1.0 / B)
         dx = Q.backward(pc, saved, dq.view(2 * K, B, 1), None, need_input_grad=True)
+        assert dx is not None
         da = dx[..., self.obs_dim:].reshape(K, 2, B, self.act_dim).sum(1)
         actor.backward_sample(pa, a_saved, alpha / B, da, actor.flat.g)
         self.actor_opt.step()

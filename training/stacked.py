@@ -26,7 +26,7 @@ from torch import Tensor
 from policies.arch import ActorSpec, has_linear, has_quadratic
 from policies.networks import LOG_STD_MAX, LOG_STD_MIN
 
-from .critics import FlatParams
+from .optim import Adam, FlatParams
 
 
 class StackedActor:
@@ -199,12 +199,14 @@ class StackedAgent:
     """
 
     critic_init = "torch"
+    nets: dict[str, FlatParams]
+    opts: dict[str, tuple[Adam, FlatParams]]
 
     def __init__(self, cfg, spec: ActorSpec, low, high, generators: list[torch.Generator],
                  seeds: list[int] | None) -> None:
         from policies.networks import make_actor
 
-        from .critics import Adam, StackedCritics, critic_init
+        from .critics import StackedCritics, critic_init
 
         self.cfg, self.spec, self.gens = cfg, spec, list(generators)
         self.K = K = len(self.gens)
@@ -242,7 +244,7 @@ class StackedAgent:
             sl = slice(None) if k is None else slice(k * flat.per_seed, (k + 1) * flat.per_seed)
             return {n: v[sl].clone() for n, v in views.items()}
 
-        d = {"format": 2, "updates": self.updates}
+        d: dict = {"format": 2, "updates": self.updates}
         for name, flat in self.nets.items():
             d[name] = part(flat)
         for name, (opt, flat) in self.opts.items():

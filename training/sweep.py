@@ -1,16 +1,21 @@
-"""`qmlp sweep CONFIG`: the cross product envs x algos x actors x seeds, one `qmlp train` per run.
+"""`qmlp sweep CONFIG`: the cross product envs x algos x actors x seeds, one training process per run.
 
 Each run gets its own directory `OUT/<env>-<algo>-<actor>-s<seed>` (the layout `qmlp report`
 and `qmlp robustness` read) and its log `OUT/<name>.log`. A run whose checkpoint already
-reaches the step budget is skipped; one with a checkpoint short of it is resumed
-(`qmlp train --resume`); any other starts afresh. So a sweep that was stopped, or a run that
-was killed, continues where it left off when the same command runs again.
+reaches the step budget is skipped; one with a checkpoint short of it is resumed (its own
+config.json, the sweep's step budget); any other starts afresh. So a sweep that was stopped,
+or a run that was killed, continues where it left off when the same command runs again.
+
+Each run's TrainConfig is made here, as `qmlp train` would make it from the same settings
+(preset first, then the `train:` settings, then env, algo, actor, seed and steps), and handed
+to training's own entry point, `python -m training CONFIG.json --out RUN_DIR` (training.__main__),
+in a process of its own.
 
 Backends: `local` runs at most `jobs` processes at a time on this machine (default: one per
-core; each run uses one torch thread). `ray` submits the same commands as Ray tasks of one CPU
+core; each run uses one torch thread). `ray` submits the same runs as Ray tasks of one CPU
 each, to the cluster at `--address` (or a local Ray instance for `--address local`). On a
 cluster, OUT must be a path every node sees (shared storage) and every node needs qmlp-ros
-installed; each task runs `python -m qmlp_ros train ...` with the worker's own Python.
+installed; each task runs `python -m training` with the worker's own Python.
 """
 
 from __future__ import annotations
@@ -20,12 +25,17 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
 from sim_bridge.envs import PAPER_ENVS
+
+from .config import TrainConfig, preset_settings, typed_settings
+from .runs import run_dir_name
 
 SWEPT = ("env", "algo", "actor", "seed", "steps")
 """TrainConfig fields the sweep sets per run; `train:` may not set them"""
@@ -63,7 +73,7 @@ class RunSpec(NamedTuple):
 
     @property
     def name(self) -> str:
-        return f"{self.env}-{self.algo}-{self.actor}-s{self.seed}"
+        return run_dir_name(self.env, self.algo, self.actor, self.seed)
 
 
 class Planned(NamedTuple):
@@ -71,8 +81,9 @@ class Planned(NamedTuple):
     run_dir: Path
     status: str
     """'done' (skipped), 'resume' (has a checkpoint short of the budget) or 'new'"""
-    args: list[str]
-    """arguments after `qmlp` (empty for 'done')"""
+    config: TrainConfig | None
+    """what the run trains with: for 'new' run_config's, for 'resume' its config.json with the sweep's
+    steps (as `qmlp train --resume DIR --steps N` takes it); None for 'done'"""
 
 
 # --- the config -----------------------------------------------------------------------------
@@ -113,7 +124,6 @@ def sweep_config_from_dict(raw: dict, where: str = "sweep config") -> SweepConfi
 def check_sweep_config(cfg: SweepConfig, where: str = "sweep config") -> None:
     from policies.arch import ACTOR_KINDS, ALGOS
     from policies.presets import PRESETS
-    from training.config import TrainConfig
 
     for a in cfg.algos:
         if a not in ALGOS:
@@ -148,8 +158,7 @@ def check_sweep_config(cfg: SweepConfig, where: str = "sweep config") -> None:
                 raise SweepConfigError(f"{where}: {e}; set preset: null to sweep other envs") from None
     for spec in run_specs(cfg):  # every run's TrainConfig must be valid before anything starts
         try:
-            TrainConfig(**{**cfg.train, "env": spec.env, "algo": spec.algo, "actor": spec.actor, "seed": spec.seed,
-                           "steps": cfg.steps}).resolved().check()
+            run_config(cfg, spec)
         except (TypeError, ValueError) as e:
             raise SweepConfigError(f"{where}: run {spec.name}: {e}") from None
 
@@ -168,17 +177,19 @@ def run_status(run_dir: Path, steps: int) -> str:
     return "done" if int(json.loads(ptr.read_text())["step"]) >= steps else "resume"
 
 
-def train_args(cfg: SweepConfig, spec: RunSpec, run_dir: Path, status: str) -> list[str]:
-    """The `qmlp` arguments that (re)start one run."""
-    if status == "resume":
-        return ["train", "--resume", str(run_dir), "--steps", str(cfg.steps)]
-    args = ["train"] + (["--preset", cfg.preset] if cfg.preset else [])
-    args += ["--env", spec.env, "--algo", spec.algo, "--actor", spec.actor, "--seed", str(spec.seed),
-             "--steps", str(cfg.steps), "--out", str(run_dir)]
-    for k, v in cfg.train.items():
-        if v is not None:
-            args += [f"--{k.replace('_', '-')}", str(v)]
-    return args
+def run_config(cfg: SweepConfig, spec: RunSpec) -> TrainConfig:
+    """A new run's TrainConfig: the preset's actor settings, then `train:` (each value the type of its
+    field, as `qmlp train` parses its flag), then the run's env, algo, actor, seed and steps; resolved
+    and checked (ValueError names the bad value)."""
+    given = {k: v for k, v in typed_settings(cfg.train).items() if v is not None}
+    values = {**preset_settings(cfg.preset, spec.env, spec.algo, spec.actor), **given, **spec._asdict(),
+              "steps": cfg.steps}
+    return TrainConfig(**values).resolved().check()
+
+
+def resume_config(run_dir: Path, steps: int) -> TrainConfig:
+    """A run's own config.json with a new step budget: what it resumes with."""
+    return dataclasses.replace(TrainConfig(**json.loads((run_dir / "config.json").read_text())), steps=steps)
 
 
 def plan(cfg: SweepConfig, out: str | Path | None = None) -> list[Planned]:
@@ -195,7 +206,11 @@ def plan(cfg: SweepConfig, out: str | Path | None = None) -> list[Planned]:
                 got = {k: have.get(k) for k in want}
                 raise SweepConfigError(f"{run_dir} holds a run of {got}, not {want}; move it away or choose another out")
         status = run_status(run_dir, cfg.steps)
-        planned.append(Planned(spec, run_dir, status, [] if status == "done" else train_args(cfg, spec, run_dir, status)))
+        if status == "done":
+            config = None
+        else:
+            config = resume_config(run_dir, cfg.steps) if status == "resume" else run_config(cfg, spec)
+        planned.append(Planned(spec, run_dir, status, config))
     return planned
 
 
@@ -207,64 +222,83 @@ def child_env() -> dict[str, str]:
     return env
 
 
-def start_run(args: list[str], log_path: str) -> tuple[subprocess.Popen, object]:
-    """Start `python -m qmlp_ros ARGS` with this Python, output appended to log_path: (process, open log)."""
-    Path(log_path).parent.mkdir(parents=True, exist_ok=True)
-    log = open(log_path, "ab")  # noqa: SIM115 (the caller closes it when the process ends)
-    log.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} qmlp {' '.join(args)}\n".encode())
-    log.flush()
-    proc = subprocess.Popen([sys.executable, "-m", "qmlp_ros", *args], stdout=log, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, env=child_env())
-    return proc, log
+class RunProcess:
+    """One run's training process (`python -m training CONFIG --out RUN_DIR`), its log and its config file.
+
+    The config is written to a temp file of this machine for the child to read; `close()` (once the
+    process has ended) closes the log and removes the file.
+    """
+
+    def __init__(self, config: TrainConfig, run_dir: Path, log_path: str, header: str) -> None:
+        Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+        self.log = open(log_path, "ab")  # noqa: SIM115 (closed by close())
+        self.log.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} {header}\n".encode())
+        self.log.flush()
+        fd, self.config_file = tempfile.mkstemp(prefix="qmlp-train-", suffix=".json")
+        with os.fdopen(fd, "w") as f:
+            json.dump(dataclasses.asdict(config), f, indent=2)
+        self.proc = subprocess.Popen([sys.executable, "-m", "training", self.config_file, "--out", str(run_dir)],
+                                     stdout=self.log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                     env=child_env())
+
+    def close(self) -> None:
+        self.log.close()
+        Path(self.config_file).unlink(missing_ok=True)
 
 
-def run_one(args: list[str], log_path: str) -> int:
-    """One run to its end (a Ray task's body); its exit status."""
-    proc, log = start_run(args, log_path)
+def run_one(config: dict, run_dir: str, log_path: str, header: str) -> int:
+    """One run to its end (a Ray task's body: plain arguments); its exit status."""
+    run = RunProcess(TrainConfig(**config), Path(run_dir), log_path, header)
     try:
-        return proc.wait()
+        return run.proc.wait()
     finally:
-        log.close()
+        run.close()
 
 
 def log_path(p: Planned) -> str:
     return str(p.run_dir.parent / f"{p.spec.name}.log")
 
 
-def run_local(todo: list[Planned], jobs: int, report=print) -> dict[str, int]:
+def describe(p: Planned) -> str:
+    """A run's line at the head of its log section (the CLI passes its own: the equivalent `qmlp train`)."""
+    return f"train {p.spec.name} ({p.status}) to {p.config.steps if p.config else '-'} steps"
+
+
+def run_local(todo: list[Planned], jobs: int, report=print,
+              header: Callable[[Planned], str] = describe) -> dict[str, int]:
     """At most `jobs` runs at a time as child processes; run name -> exit status."""
     pending = list(todo)
-    running: dict[subprocess.Popen, Planned] = {}
+    running: dict[RunProcess, Planned] = {}
     results: dict[str, int] = {}
-    logs = {}
     try:
         while pending or running:
             while pending and len(running) < jobs:
                 p = pending.pop(0)
-                proc, logs[p.spec.name] = start_run(p.args, log_path(p))
-                running[proc] = p
-                report(f"started {p.spec.name} ({p.status}, pid {proc.pid})")
+                assert p.config is not None, f"{p.spec.name} is done; nothing to run"
+                run = RunProcess(p.config, p.run_dir, log_path(p), header(p))
+                running[run] = p
+                report(f"started {p.spec.name} ({p.status}, pid {run.proc.pid})")
             time.sleep(0.2)
-            for proc in [q for q in running if q.poll() is not None]:
-                p = running.pop(proc)
-                logs.pop(p.spec.name).close()
-                results[p.spec.name] = proc.returncode
-                report(f"{'finished' if proc.returncode == 0 else 'FAILED'} {p.spec.name} (exit {proc.returncode}); "
-                       f"log {log_path(p)}")
+            for run in [r for r in running if r.proc.poll() is not None]:
+                p = running.pop(run)
+                run.close()
+                rc = run.proc.returncode
+                results[p.spec.name] = rc
+                report(f"{'finished' if rc == 0 else 'FAILED'} {p.spec.name} (exit {rc}); log {log_path(p)}")
     finally:
-        for proc in running:  # interrupted: stop our own children (by PID); they resume next time
-            proc.terminate()
-        for proc in running:
+        for run in running:  # interrupted: stop our own children (by PID); they resume next time
+            run.proc.terminate()
+        for run in running:
             try:
-                proc.wait(timeout=30)
+                run.proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
-                proc.kill()
-        for log in logs.values():
-            log.close()
+                run.proc.kill()
+            run.close()
     return results
 
 
-def run_ray(todo: list[Planned], address: str | None, jobs: int | None, report=print) -> dict[str, int]:
+def run_ray(todo: list[Planned], address: str | None, jobs: int | None, report=print,
+            header: Callable[[Planned], str] = describe) -> dict[str, int]:
     """The same runs as Ray tasks of one CPU each; address 'local' starts a local Ray instance."""
     try:
         import ray
@@ -278,7 +312,8 @@ def run_ray(todo: list[Planned], address: str | None, jobs: int | None, report=p
             ray.init(address=address, log_to_driver=False)
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(run_one)
-        refs = {task.remote(p.args, log_path(p)): p for p in todo}
+        refs = {task.remote(dataclasses.asdict(p.config), str(p.run_dir), log_path(p), header(p)): p
+                for p in todo if p.config is not None}
         for p in todo:
             report(f"submitted {p.spec.name} ({p.status})")
         results: dict[str, int] = {}

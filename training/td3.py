@@ -4,7 +4,8 @@ The update reads top to bottom: critic, then every `policy_delay` updates the ac
 the targets. It runs K seeds at once (K = 1 for a single run): every tensor has a leading
 seed dimension, each seed has its own networks, optimiser entries and torch.Generator, and
 the seeds' losses are summed, which leaves each seed's gradient its own. The same
-mathematics as `training.reference.ReferenceTD3`, which a test checks parameter by parameter.
+mathematics as the plain ReferenceTD3 of tests/oracles/reference.py, which a test checks parameter by
+parameter.
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ from policies.arch import ActorSpec
 
 from .buffer import Batch
 from .config import TrainConfig
-from .critics import StackedCritics, critic_input, members, polyak_update
+from .critics import StackedCritics, critic_input, members
+from .optim import polyak_update
 from .stacked import StackedAgent
 
 Q = StackedCritics
@@ -79,6 +81,7 @@ class TD3(StackedAgent):
         q1p = self._q1p
         q1, saved = Q.forward(q1p, critic_input(b.obs, a, 1))
         dx = Q.backward(q1p, saved, torch.full_like(q1, -1.0 / B), None, need_input_grad=True)
+        assert dx is not None
         actor.backward_action(pa, a_saved, dx[..., self.obs_dim:], actor.flat.g)
         self.actor_opt.step()
         self._for_losses["actor"] = q1

@@ -2,13 +2,20 @@
 one `qmlp train` run per directory; finished runs are skipped and unfinished ones resumed, so
 running the same command again continues a stopped sweep. See configs/paper-full.yaml.
 """
+# Each run is trained by training's own entry point with its TrainConfig (training.sweep); the
+# `qmlp train` command shown for it (the dry run, the head of its log) is the one that makes the
+# same config, built here, where `qmlp train`'s flags are defined.
 
 from __future__ import annotations
 
 import argparse
 import os
+from typing import TYPE_CHECKING
 
 from .errors import CLIError
+
+if TYPE_CHECKING:
+    from training.sweep import Planned, SweepConfig
 
 
 def register(sub) -> None:
@@ -48,6 +55,19 @@ def config_keys_help() -> str:
     return "\n".join(lines)
 
 
+def train_command(cfg: SweepConfig, p: Planned) -> list[str]:
+    """The `qmlp` arguments that would (re)start planned run `p` of sweep `cfg` with the same config."""
+    if p.status == "resume":
+        return ["train", "--resume", str(p.run_dir), "--steps", str(cfg.steps)]
+    args = ["train"] + (["--preset", cfg.preset] if cfg.preset else [])
+    args += ["--env", p.spec.env, "--algo", p.spec.algo, "--actor", p.spec.actor, "--seed", str(p.spec.seed),
+             "--steps", str(cfg.steps), "--out", str(p.run_dir)]
+    for k, v in cfg.train.items():
+        if v is not None:
+            args += [f"--{k.replace('_', '-')}", str(v)]
+    return args
+
+
 def run(args: argparse.Namespace) -> int:
     from training.sweep import SweepConfigError, load_sweep_config, plan, run_local, run_ray
 
@@ -66,15 +86,19 @@ def run(args: argparse.Namespace) -> int:
           f"{counts['done']} done, {counts['resume']} to resume, {counts['new']} new")
     if args.dry_run:
         for p in planned:
-            print(f"  {p.status:>6}  {p.spec.name}" + (f"  qmlp {' '.join(p.args)}" if p.args else ""))
+            print(f"  {p.status:>6}  {p.spec.name}" + (f"  qmlp {' '.join(train_command(cfg, p))}"
+                                                        if p.status != "done" else ""))
         return 0
     if not todo:
         return 0
+    def header(p: Planned) -> str:
+        return "qmlp " + " ".join(train_command(cfg, p))
+
     try:
         if args.backend == "local":
-            results = run_local(todo, args.jobs or os.cpu_count() or 1)
+            results = run_local(todo, args.jobs or os.cpu_count() or 1, header=header)
         else:
-            results = run_ray(todo, args.address, args.jobs)
+            results = run_ray(todo, args.address, args.jobs, header=header)
     except SweepConfigError as e:
         raise CLIError(str(e)) from None
     failed = sorted(name for name, rc in results.items() if rc != 0)

@@ -30,19 +30,15 @@ def register(sub) -> None:
 
 
 def resolve_config(args: argparse.Namespace):
-    from policies.presets import PRESETS
-    from training.config import TrainConfig
+    from training.config import TrainConfig, preset_settings
 
     base = {}
     if args.preset:
-        env = args.env or TrainConfig.env
-        algo = args.algo or TrainConfig.algo
-        actor = args.actor or TrainConfig.actor
         try:
-            hidden, kappa, init = PRESETS[args.preset](env, algo, actor)
+            base = preset_settings(args.preset, args.env or TrainConfig.env, args.algo or TrainConfig.algo,
+                                   args.actor or TrainConfig.actor)
         except ValueError as e:
             raise CLIError(str(e)) from None
-        base = {"hidden": hidden, "kappa": kappa, "init": init}
     try:
         return dataclass_from_args(TrainConfig, args, **base).resolved().check()
     except (TypeError, ValueError) as e:
@@ -51,8 +47,8 @@ def resolve_config(args: argparse.Namespace):
 
 def run_seeds(args: argparse.Namespace) -> int:
     from sim_bridge.envs import EnvError
-    from training.batched import parse_seeds, seed_dirs, train_seeds
     from training.config import TrainConfig
+    from training.trainer import done_line, parse_seeds, seed_dirs, train_seeds
 
     try:
         seeds = parse_seeds(args.seeds)
@@ -89,14 +85,14 @@ def run_seeds(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise CLIError(str(e)) from None
     for r in results:
-        print(f"done: seed {r['seed']}, {r['steps']:,} steps, best eval return {r['best_return']:.1f}; "
-              f"actors in {r['run_dir']}/best.safetensors and last.safetensors")
+        print(done_line(r, seed=True))
     return 0
 
 
 def run(args: argparse.Namespace) -> int:
     from training.config import TrainConfig
-    from training.loop import train
+    from training.runs import run_dir_name
+    from training.trainer import done_line, train
 
     if args.seeds:
         return run_seeds(args)
@@ -110,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
             cfg = dataclasses.replace(cfg, steps=args.steps)
     else:
         cfg = resolve_config(args)
-        run_dir = Path(args.out or f"runs/{cfg.env}-{cfg.algo}-{cfg.actor}-s{cfg.seed}")
+        run_dir = Path(args.out or Path("runs") / run_dir_name(cfg.env, cfg.algo, cfg.actor, cfg.seed))
         if (run_dir / "checkpoint" / "latest.json").exists():
             raise CLIError(f"{run_dir} already holds a run; continue it with --resume {run_dir}, "
                            "or choose another --out")
@@ -120,6 +116,5 @@ def run(args: argparse.Namespace) -> int:
         result = train(cfg, run_dir)
     except EnvError as e:
         raise CLIError(str(e)) from None
-    print(f"done: {result['steps']:,} steps, best eval return {result['best_return']:.1f}; "
-          f"actors in {run_dir}/best.safetensors and last.safetensors")
+    print(done_line(result))
     return 0

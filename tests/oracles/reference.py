@@ -6,7 +6,7 @@ plain torch.optim.Adam (neither fused nor foreach), a Python-loop Polyak update 
 through everything. Random draws come from the same torch.Generator in the same order as
 the fast path (TD3: target noise; SAC: next-action noise, then actor noise), so the same
 batch, initial weights and generator state give the same parameters after an update.
-Used by tests/test_speed_equivalence.py; never in training.
+A test oracle (tests/test_speed_equivalence.py), not part of the package.
 """
 
 from __future__ import annotations
@@ -19,9 +19,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from policies.networks import Actor
-
-from .buffer import Batch
-from .config import TrainConfig
+from training.buffer import Batch
+from training.config import TrainConfig
 
 
 def make_critic(layers: list[tuple[torch.Tensor, torch.Tensor]]) -> nn.Sequential:

@@ -1,0 +1,367 @@
+"""The training loop for K >= 1 seeds: act, store, update, evaluate, checkpoint; resumable and deterministic.
+
+`qmlp train` runs one seed (K = 1); `qmlp train --seeds 0-4` runs K seeds of one
+configuration in one process. The seeds share nothing but the matmuls: each has its own
+initial weights (drawn as a run of that seed alone draws them), replay buffer,
+torch.Generator (replay sampling, target noise, SAC samples), numpy RNG (random start
+actions, TD3 exploration noise), training env and evaluations. The networks of all seeds are
+stacked (K actors, 2K critics: training.stacked), so each layer of an update is one batched
+matmul over every seed; the envs are stepped one after the other.
+
+Each seed's run directory holds:
+    config.json       the resolved TrainConfig (with that seed)
+    progress.csv      one row per evaluation (step 0 and every eval_every steps)
+    tb/               TensorBoard event files
+    best.safetensors  the actor of the best evaluation so far (the paper's "best checkpoint")
+    last.safetensors  the actor at the last checkpoint and at the end
+    checkpoint/       the full training state (see training.checkpoint)
+
+Same seed, same machine: the same progress.csv (but for the wall-time columns), killed
+and resumed or not. Checkpoints are taken per seed, at that seed's first episode end after
+every `checkpoint_every` steps (so no env state need be saved mid-episode), in one format
+whatever K is:
+
+- any one seed's directory can be resumed alone, `qmlp train --resume DIR`;
+- a batch can be resumed as a batch, `qmlp train --seeds ... --resume PARENT`, when every
+  seed's latest checkpoint is at the same step, which is always so for envs whose episodes
+  all have the same length (HalfCheetah: 1,000 steps) and otherwise only by chance. Where
+  they differ, the error says so and each seed can be resumed alone.
+
+A seed of a batch computes the same mathematics as a run of that seed alone (a test checks
+the update seed by seed); its floating-point results can differ from a lone run's in the
+last bits, so curves are identical in distribution, not bit for bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from policies.arch import ActorSpec
+from policies.numpy_actor import NumpyActor
+from policies.policy_file import PolicyCard, save_policy
+from sim_bridge.core import SimCore
+from sim_bridge.envs import info_of, make_env
+
+from .buffer import ReplayBuffer
+from .checkpoint import load_checkpoint, save_checkpoint
+from .config import TrainConfig
+from .evaluate import EvalResult, evaluate
+from .progress import ProgressLog, record_evaluation
+from .runs import run_dir_name
+
+EVAL_SEED_OFFSET = 10_000
+"""evaluation episodes of a run seeded s use seeds s + 10_000 + i: apart from training's"""
+
+
+def actor_spec(cfg: TrainConfig, obs_dim: int, act_dim: int) -> ActorSpec:
+    return ActorSpec.build(cfg.actor, obs_dim, act_dim, cfg.hidden, kappa=cfg.kappa, n_f=cfg.n_f, algo=cfg.algo)
+
+
+def make_agent(cfg: TrainConfig, spec: ActorSpec, low, high, generators: list[torch.Generator],
+               seeds: list[int] | None = None):
+    """TD3 or SAC for len(generators) seeds; `seeds` (one per generator) seeds each one's initialisation."""
+    from .sac import SAC
+    from .td3 import TD3
+
+    return (TD3 if cfg.algo == "td3" else SAC)(cfg, spec, low, high, generators, seeds)
+
+
+def numpy_actor_of(agent, k: int = 0) -> NumpyActor:
+    """Seed k's actor as the NumpyActor that evaluation and the policy node run."""
+    return NumpyActor(agent.spec, {n: v.numpy() for n, v in agent.actor_state_dict(k).items()})
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0-4' -> [0, 1, 2, 3, 4]; '0,2,5' and '0-2,7' too. Raises ValueError naming the bad part."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        try:
+            lo, _, hi = part.partition("-")
+            a, b = int(lo), int(hi or lo)
+            if a < 0 or b < a:
+                raise ValueError
+            seeds += list(range(a, b + 1))
+        except ValueError:
+            raise ValueError(f"--seeds: {part!r} is not a seed or a range like 0-4 (in {text!r})") from None
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds {text!r} names a seed twice")
+    return seeds
+
+
+def seed_dirs(out: str | Path, seeds: list[int], cfg: TrainConfig) -> list[Path]:
+    """Run directories: `out` with {seed} replaced, or out/<env>-<algo>-<actor>-s<seed> if it has no {seed}."""
+    out = str(out)
+    if "{seed}" in out:
+        return [Path(out.format(seed=s)) for s in seeds]
+    return [Path(out) / run_dir_name(cfg.env, cfg.algo, cfg.actor, s) for s in seeds]
+
+
+@dataclass
+class SeedRun:
+    """What belongs to one seed alone."""
+
+    cfg: TrainConfig
+    """the run's config, with this seed"""
+    run_dir: Path
+    env: Any
+    """the training env (gymnasium)"""
+    rng: np.random.Generator
+    gen: torch.Generator
+    progress: ProgressLog = field(init=False)
+    """opened by Trainer.run (fresh, or trimmed to the checkpoint's rows)"""
+    tb: Any = None
+    """its TensorBoard SummaryWriter"""
+    episodes: int = 0
+    best_return: float = -float("inf")
+    last_eval: dict | None = None
+    ep_ret: float = 0.0
+    next_ckpt: int = 0
+    ckpt_step: int = -1
+    """the step of this seed's latest checkpoint (-1: none yet)"""
+    wall_offset: float = 0.0
+
+
+class Trainer:
+    """K seeds of `cfg` trained together, seed k in run_dirs[k]; `run()` trains to cfg.steps, resuming any checkpoint.
+
+    `seeds` None: one run of cfg.seed in `run_dirs` (one directory), reported as a single run
+    (a progress bar on a terminal, else a line per evaluation). A list: a seed batch (its own
+    seed field ignored), one line per evaluation naming every seed.
+    """
+
+    def __init__(self, cfg: TrainConfig, run_dirs: str | Path | list[Path], seeds: list[int] | None = None, *,
+                 progress_bar: bool | None = None, log=print) -> None:
+        self.cfg = cfg = cfg.resolved().check()
+        self.batch = seeds is not None
+        if seeds is None:
+            if isinstance(run_dirs, list):
+                raise ValueError(f"one run (no seeds) needs one run directory, got {len(run_dirs)}")
+            seeds, dirs = [cfg.seed], [Path(run_dirs)]
+        else:
+            dirs = [Path(d) for d in ([run_dirs] if isinstance(run_dirs, str | Path) else run_dirs)]
+        if len(seeds) != len(dirs) or not seeds:
+            raise ValueError(f"{len(seeds)} seeds but {len(dirs)} run directories")
+        self.seeds, self.K, self.log = list(seeds), len(seeds), log
+        self.progress_bar = (not self.batch and sys.stderr.isatty()) if progress_bar is None else progress_bar
+        torch.set_num_threads(cfg.threads)
+        self.runs: list[SeedRun] = []
+        for s, d in zip(self.seeds, dirs, strict=True):
+            d.mkdir(parents=True, exist_ok=True)
+            self.runs.append(SeedRun(dataclasses.replace(cfg, seed=s), d, make_env(cfg.env),
+                                     np.random.default_rng(s), torch.Generator().manual_seed(s)))
+        self.info = info_of(self.runs[0].env, cfg.env)
+        self.spec = actor_spec(cfg, self.info.obs_dim, self.info.act_dim)
+        self.low = np.asarray(self.info.action_low, np.float32)
+        self.high = np.asarray(self.info.action_high, np.float32)
+        gens = [r.gen for r in self.runs]
+        self.agent = make_agent(cfg, self.spec, self.low, self.high, gens, self.seeds)
+        self.buffer = ReplayBuffer(self.info.obs_dim, self.info.act_dim, cfg.buffer_size, gens)
+        self.eval_core = SimCore(cfg.env)
+        self.t = 0
+        self._evaluated: tuple[int, list[EvalResult]] | None = None
+        """(agent.updates, results) of the last evaluation: unchanged actors need no second one"""
+
+    # --- the run --------------------------------------------------------------------
+    def run(self) -> list[dict]:
+        """Train to cfg.steps; per seed: run_dir, seed, steps, best_return, last_eval."""
+        cfg, K = self.cfg, self.K
+        learning_starts = cfg.learning_starts
+        assert learning_starts is not None, "a resolved config sets learning_starts"
+        states = [load_checkpoint(r.run_dir) for r in self.runs]
+        resumed = any(s is not None for s in states)
+        obs = np.zeros((K, self.info.obs_dim), np.float32)
+        if resumed:
+            obs = self._restore(states)
+        else:
+            for k, r in enumerate(self.runs):
+                (r.run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(r.cfg), indent=2))
+                r.progress = ProgressLog(r.run_dir / "progress.csv")
+                obs[k] = r.env.reset(seed=r.cfg.seed)[0]
+        from torch.utils.tensorboard import SummaryWriter
+
+        for r in self.runs:
+            r.tb = SummaryWriter(str(r.run_dir / "tb"), purge_step=self.t if resumed else None)
+            r.next_ckpt = (self.t // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+        self.t_start_wall = time.perf_counter() - self.runs[0].wall_offset
+        self._mark = (self.t, time.perf_counter())
+        if self.t == 0 and self.runs[0].progress.rows == 0:
+            self._evaluate()
+        bar = self._bar()
+        envs, rngs = [r.env for r in self.runs], [r.rng for r in self.runs]
+        action = np.zeros((K, self.info.act_dim), np.float32)
+        reward = np.zeros(K, np.float32)
+        terminated = np.zeros(K, bool)
+        next_obs = np.zeros_like(obs)
+        try:
+            while self.t < cfg.steps:
+                # --- act ---------------------------------------------------------------
+                if self.t < cfg.start_steps:
+                    for k, rng in enumerate(rngs):
+                        action[k] = rng.uniform(self.low, self.high)
+                else:
+                    action = self.agent.act(obs, rngs)
+                ends = []
+                for k, env in enumerate(envs):
+                    o, rew, term, trunc, _ = env.step(action[k])
+                    next_obs[k], reward[k], terminated[k] = o, rew, term
+                    self.runs[k].ep_ret += float(rew)
+                    if term or trunc:
+                        ends.append(k)
+                # time-limit truncation is not termination: only `terminated` cuts the bootstrap
+                self.buffer.add(obs, action, reward, next_obs, terminated)
+                obs[:] = next_obs
+                self.t += 1
+                # --- learn -------------------------------------------------------------
+                if self.t >= learning_starts and len(self.buffer) >= cfg.batch_size:
+                    for _ in range(cfg.updates_per_step):
+                        self.agent.update(self.buffer.sample(cfg.batch_size))
+                # --- evaluate ----------------------------------------------------------
+                if self.t % cfg.eval_every == 0:
+                    self._evaluate()
+                    if bar is not None:
+                        bar.set_postfix_str(self._postfix(), refresh=False)
+                if bar is not None and self.t % 100 == 0:
+                    bar.update(100)
+                # --- episode ends, checkpoints (per seed) -----------------------------
+                for k in ends:
+                    r = self.runs[k]
+                    r.episodes += 1
+                    r.tb.add_scalar("train/episode_return", r.ep_ret, self.t)
+                    if self.t >= r.next_ckpt or self.t >= cfg.steps:
+                        self._checkpoint(k)
+                        r.next_ckpt = (self.t // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+                    obs[k] = r.env.reset()[0]
+                    r.ep_ret = 0.0
+        finally:
+            if bar is not None:
+                bar.close()
+        for k, r in enumerate(self.runs):
+            self._save_actor(k, "last.safetensors", r.last_eval["eval_mean_return"] if r.last_eval else None)
+            if r.ckpt_step != self.t:
+                # the run ended mid-episode: record where it ended (resume with a higher --steps restarts
+                # that episode from a reset, which is the only difference from an uninterrupted run)
+                self._checkpoint(k)
+            r.tb.close()
+        return [{"run_dir": str(r.run_dir), "seed": r.cfg.seed, "steps": self.t, "best_return": r.best_return,
+                 "last_eval": r.last_eval} for r in self.runs]
+
+    # --- pieces ---------------------------------------------------------------------
+    def _evaluate(self) -> None:
+        cfg = self.cfg
+        if self._evaluated is not None and self._evaluated[0] == self.agent.updates:
+            results = self._evaluated[1]  # no update since the last evaluation: the same actors, the same episodes
+        else:
+            results = [evaluate(numpy_actor_of(self.agent, k), cfg.env, cfg.eval_episodes,
+                                seed=r.cfg.seed + EVAL_SEED_OFFSET, core=self.eval_core)
+                       for k, r in enumerate(self.runs)]
+            self._evaluated = (self.agent.updates, results)
+        now = time.perf_counter()
+        t0, w0 = self._mark
+        sps = (self.t - t0) / (now - w0) if self.t > t0 else 0.0  # env steps per second of each seed
+        self._mark = (self.t, now)
+        losses = {name: v.tolist() for name, v in self.agent.losses().items()}
+        for k, (r, res) in enumerate(zip(self.runs, results, strict=True)):
+            r.last_eval = record_evaluation(
+                r.progress, r.tb, self.t, res, episodes=r.episodes, updates=self.agent.updates,
+                wall_s=now - self.t_start_wall, steps_per_s=sps, losses={n: v[k] for n, v in losses.items()})
+            if res.mean > r.best_return:
+                r.best_return = res.mean
+                self._save_actor(k, "best.safetensors", res.mean)
+        if self.batch:
+            returns = "  ".join(f"s{r.cfg.seed} {res.mean:8.1f}" for r, res in zip(self.runs, results, strict=True))
+            self.log(f"step {self.t:>9,}  eval {returns}  {sps:6.1f} steps/s per seed, {sps * self.K:7.1f} in all",
+                     flush=True)
+        elif not self.progress_bar:
+            res, r = results[0], self.runs[0]
+            self.log(f"step {self.t:>9,}  eval {res.mean:9.1f} +- {res.std:7.1f}  len {res.mean_length:6.1f}  "
+                     f"{sps:6.1f} steps/s  best {r.best_return:9.1f}", flush=True)
+
+    def _postfix(self) -> str:
+        e = self.runs[0].last_eval
+        return f"eval {e['eval_mean_return']:.1f} @ {e['step']:,}, {e['steps_per_s']:.0f} steps/s" if e else ""
+
+    def _bar(self):
+        if not self.progress_bar:
+            return None
+        from tqdm import tqdm
+
+        return tqdm(total=self.cfg.steps, initial=self.t, unit="step", dynamic_ncols=True,
+                    desc=f"{self.cfg.algo} {self.cfg.actor} {self.cfg.env}", postfix=self._postfix())
+
+    def _save_actor(self, k: int, name: str, eval_return: float | None) -> None:
+        r = self.runs[k]
+        card = PolicyCard(self.cfg.env, self.spec, self.info.action_low, self.info.action_high, init=self.cfg.init,
+                          train_steps=self.t, seed=r.cfg.seed, eval_return=eval_return)
+        save_policy(r.run_dir / name, card, self.agent.actor_state_dict(k))
+
+    def _checkpoint(self, k: int) -> None:
+        """Seed k's full training state at its episode boundary (its env is reset right after)."""
+        r = self.runs[k]
+        self.buffer.save_new(r.run_dir / "checkpoint" / "buffer", k)
+        state = {
+            "t": self.t, "episodes": r.episodes, "best_return": r.best_return,
+            "progress_rows": r.progress.rows, "last_eval": r.last_eval,
+            "wall": time.perf_counter() - self.t_start_wall, "buffer_total": self.buffer.total,
+            "agent": self.agent.state_dict(k), "torch_gen": r.gen.get_state(),
+            "rng": r.rng.bit_generator.state, "env_rng": r.env.unwrapped.np_random.bit_generator.state,
+            "config": dataclasses.asdict(r.cfg),
+        }
+        save_checkpoint(r.run_dir, state, self.t)
+        r.ckpt_step = self.t
+        self._save_actor(k, "last.safetensors", r.last_eval["eval_mean_return"] if r.last_eval else None)
+
+    def _restore(self, states: list[dict | None]) -> np.ndarray:
+        """Every seed from its latest checkpoint (all at one step); the observations to go on from."""
+        steps = {r.run_dir: (None if s is None else int(s["t"])) for r, s in zip(self.runs, states, strict=True)}
+        if len(set(steps.values())) != 1:
+            where = ", ".join(f"{d}: {t if t is not None else 'no checkpoint'}" for d, t in steps.items())
+            raise ValueError(f"the seeds' latest checkpoints are at different steps ({where}); a batch resumes only "
+                             "from one common step. Resume each seed alone with qmlp train --resume DIR")
+        have = [s for s in states if s is not None]  # all of them (one common step, and not "none")
+        self.t = int(have[0]["t"])
+        obs = np.zeros((self.K, self.info.obs_dim), np.float32)
+        for k, (r, st) in enumerate(zip(self.runs, have, strict=True)):
+            r.episodes, r.best_return, r.last_eval = int(st["episodes"]), float(st["best_return"]), st["last_eval"]
+            r.wall_offset = float(st["wall"])
+            self.agent.load_state_dict(st["agent"], k)
+            r.gen.set_state(st["torch_gen"])
+            r.rng.bit_generator.state = st["rng"]
+            r.progress = ProgressLog(r.run_dir / "progress.csv", keep_rows=int(st["progress_rows"]))
+            r.env.reset(seed=r.cfg.seed)  # make the env usable, then put its RNG where it was
+            r.env.unwrapped.np_random.bit_generator.state = st["env_rng"]
+            obs[k] = r.env.reset()[0]
+            r.ckpt_step = self.t
+        self.buffer.load([r.run_dir / "checkpoint" / "buffer" for r in self.runs], int(have[0]["buffer_total"]))
+        if self.batch:
+            self.log(f"resumed {self.K} seeds at step {self.t:,}", flush=True)
+        else:
+            r = self.runs[0]
+            self.log(f"resumed {r.run_dir} at step {self.t:,} ({r.progress.rows} evaluations kept)", flush=True)
+        return obs
+
+
+def done_line(result: dict, *, seed: bool = False) -> str:
+    """What `qmlp train` prints at the end of a run (`seed`: of one seed of a batch)."""
+    who = f"seed {result['seed']}, " if seed else ""
+    return (f"done: {who}{result['steps']:,} steps, best eval return {result['best_return']:.1f}; "
+            f"actors in {result['run_dir']}/best.safetensors and last.safetensors")
+
+
+def train(cfg: TrainConfig, run_dir: str | Path, **kw) -> dict:
+    """One run of cfg.seed in run_dir: run_dir, seed, steps, best_return, last_eval."""
+    return Trainer(cfg, run_dir, **kw).run()[0]
+
+
+def train_seeds(cfg: TrainConfig, seeds: list[int], run_dirs: list[Path], **kw) -> list[dict]:
+    """A seed batch, seed k in run_dirs[k]; one dict per seed as `train` returns."""
+    return Trainer(cfg, run_dirs, seeds, **kw).run()
