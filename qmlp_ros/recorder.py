@@ -1,11 +1,12 @@
 """The recorder: the loop's topics into a rosbag2-compatible bag, losing nothing.
 
-`qmlp record [--topics T ...] [--out DIR] [--meta KEY=VALUE ...] [--ros-args ...]`
+`qmlp record [--topics T ...] [--out DIR] [--meta KEY=VALUE ...] [--min-free-mb MB] [--ros-args ...]`
 
 Subscribes raw (the CDR bytes go to the file as received, never deserialised) to the
-chosen topics, by default every topic of sim_bridge.topics.TOPICS, and writes them with
-qmlp_ros.bag.writer.BagWriter (layout: qmlp_ros/bag/__init__.py). Topics outside the
-contract are subscribed when they appear on the graph, with the type they are published with.
+chosen topics, by default every topic of sim_bridge.topics.TOPICS but its own status, and
+writes them with qmlp_ros.bag.writer.BagWriter (layout: qmlp_ros/bag/__init__.py). Topics
+outside the contract are subscribed when they appear on the graph, with the type they are
+published with.
 
 | topics            | subscription QoS                       | why                                              |
 |-------------------|----------------------------------------|--------------------------------------------------|
@@ -27,6 +28,25 @@ Recording guarantees:
   written to the OS at least that often; `qmlp bag recover` rebuilds the summary after a kill.
 - **SIGINT and SIGTERM finish the bag.** Queued messages are drained, then the summary,
   statistics, final metadata records and metadata.yaml are written; exit status 0.
+- **A full disk is an expected end, not a crash.** Below, "T" is the sim time of the last
+  /clock message on disk, and every line is also the `reason` of the last status.
+
+| what happens | the recorder | exit |
+|---|---|---|
+| free space on the bag's file system falls below `min_free_mb` (checked at every flush) | stops taking messages, finishes the bag (it still has room): `free space on the file system of DIR fell below min_free_mb (100 MB) ...: stopped recording (N messages, up to sim time T s; the bag is finished)` | 4 |
+| less than `min_free_mb` free at start | records nothing: `only F MB free on the file system of DIR, below min_free_mb ...` | 4 |
+| a write or flush refused: ENOSPC, EDQUOT, EFBIG (a file-size limit), EIO | stops writing; the file is cut back to its last whole chunk, the writer's space reserve is freed (bag/writer.py): `no space left on device writing DIR (N messages, up to sim time T s, recoverable with qmlp bag recover DIR)`; `qmlp bag recover DIR` finishes it in place even on the full disk | 3 |
+
+  `min_free_mb` 0 turns the check off (then only a refused write stops it). Everything up to the
+  last flush is kept: at most `flush_period` of messages is lost to a refused write, none to the
+  min_free_mb stop.
+
+Status, `/qmlp/recorder_status` (std_msgs/String, latched, JSON; at start, every
+STATUS_PERIOD_S and at exit): state (`recording`, `done`, `low_space`, `storage_error`), bag,
+messages (taken), durable_messages (whole on disk), sim_time (of the last /clock on disk),
+free_mb, min_free_mb, and at the end reason (the line above, '' for `done`), recoverable,
+exit_status. The last one is sent before the process exits and waited for (1 s), so `qmlp sim`
+can say why the recorder stopped without reading its log.
 
 Run metadata (MCAP metadata record `qmlp_run`, and `custom_data` of metadata.yaml with a
 `qmlp.` prefix): the `--meta` pairs; `project_version`, `git_revision`, `recorder_started`;
@@ -35,7 +55,8 @@ and, taken from the latched topics as they arrive: `active_policies` (every mess
 `bridge_status` (the last of each), `env`/`seed`/`mode` if the bridge states them and
 `--meta` did not; at close `recorded_counts` (messages per topic).
 
-At exit it prints the per-topic counts (its own) and a last line `recorded: {json}`.
+At exit it prints the per-topic counts (its own) and a line `recorded: {json}`; a recorder that
+stopped early prints its reason last (`qmlp record: <reason>`) and exits with the status above.
 """
 
 from __future__ import annotations
@@ -43,6 +64,7 @@ from __future__ import annotations
 import json
 import subprocess
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,11 +75,19 @@ from sim_bridge import topics as contract
 
 from .bag import qos_yaml, schema
 from .bag.metadata import BagMetadata
-from .bag.writer import BagWriter
+from .bag.space import free_mb
+from .bag.writer import BagWriter, StorageError
 
 DEFAULT_DEPTH = 10_000
 FLUSH_PERIOD_S = 0.5
 GRAPH_POLL_S = 1.0
+STATUS_PERIOD_S = 1.0
+DEFAULT_MIN_FREE_MB = 100.0
+"""below this much free space on the bag's file system the recorder stops cleanly (0: no check)"""
+EXIT_STORAGE_ERROR = 3
+"""exit status: the file system refused a write (ENOSPC, EDQUOT, EFBIG, EIO); the bag is recoverable"""
+EXIT_LOW_SPACE = 4
+"""exit status: free space below min_free_mb (at start: nothing recorded; later: the bag is finished)"""
 _JSON_TOPICS = (contract.ACTIVE_POLICY, contract.PERTURBATIONS, contract.BRIDGE_STATUS, contract.EPISODE)
 
 
@@ -91,6 +121,29 @@ def subscription_qos(kind: str, depth: int):
                       durability=DurabilityPolicy.TRANSIENT_LOCAL if transient else DurabilityPolicy.VOLATILE)
 
 
+class RecordingStopped(Exception):
+    """The recorder stopped before it was asked to: str() is the one-line reason, `exit_status` its status."""
+
+    def __init__(self, reason: str, exit_status: int, recoverable: bool = False) -> None:
+        super().__init__(reason)
+        self.exit_status, self.recoverable = exit_status, recoverable
+
+
+def default_topics() -> list[str]:
+    """What `qmlp record` records by default: every contract topic but the recorder's own status."""
+    return [t.name for t in contract.TOPICS if t.name != contract.RECORDER_STATUS]
+
+
+def _sim_time(clock_cdr: bytes | None) -> float | None:
+    if clock_cdr is None:
+        return None
+    from rclpy.serialization import deserialize_message
+    from rosgraph_msgs.msg import Clock
+
+    c = deserialize_message(clock_cdr, Clock).clock
+    return c.sec + c.nanosec * 1e-9
+
+
 class Recorder:
     """Subscriptions of one node into one BagWriter.
 
@@ -100,9 +153,19 @@ class Recorder:
     """
 
     def __init__(self, node, bag: BagWriter, topic_names: list[str] | None = None, depth: int = DEFAULT_DEPTH,
-                 flush_period: float = FLUSH_PERIOD_S, use_timer: bool = False) -> None:
+                 flush_period: float = FLUSH_PERIOD_S, use_timer: bool = False, min_free_mb: float = 0.0) -> None:
+        """`min_free_mb` > 0: at every flush, if the bag's file system has less free space, stop
+        (`low_space` is set and `run_loop` ends; the bag can still be closed). 0: no check."""
         self.node, self.bag, self.depth, self.flush_period = node, bag, depth, flush_period
-        names = list(topic_names) if topic_names else [t.name for t in contract.TOPICS]
+        self.min_free_mb = min_free_mb
+        self.low_space: RecordingStopped | None = None
+        """set by flush() once free space fell below min_free_mb: take no more messages, close the bag"""
+        self.free_mb: float | None = None
+        """free space at the last check (None: never checked)"""
+        self._last_clock: bytes | None = None
+        self.durable_clock: bytes | None = None
+        """the last /clock message whole on disk (at the last flush that completed)"""
+        names = list(topic_names) if topic_names else default_topics()
         self.topics: list[_Topic] = []
         for name in dict.fromkeys(names):
             try:
@@ -115,6 +178,7 @@ class Recorder:
             if t.type:
                 self._subscribe(t)
         self.latched = _Latched()
+        self._clock_idx = next((i for i, t in enumerate(self.topics) if t.name == contract.CLOCK), -1)
         self.started = time.monotonic()
         self._last_flush = time.monotonic()
         self._last_graph_poll = 0.0
@@ -161,7 +225,9 @@ class Recorder:
         self.bag.write(t.channel, data, log_time, info.get("source_timestamp") or log_time,
                        info.get("publication_sequence_number") or 0)
         t.count += 1
-        if t.is_json:
+        if idx == self._clock_idx:
+            self._last_clock = data
+        elif t.is_json:
             self._note_json(t, data)
 
     def _open_channel(self, t: _Topic) -> int:
@@ -191,14 +257,37 @@ class Recorder:
 
     # --- flushing and closing -------------------------------------------------------------
     def flush(self) -> None:
+        """Flush the chunk (StorageError if the file system refuses it), then check free space."""
+        clock = self._last_clock
         self.bag.flush()
+        self.durable_clock = clock
         self._last_flush = time.monotonic()
+        if self.min_free_mb > 0 and self.low_space is None:
+            self.free_mb = free_mb(self.bag.dir)
+            if self.free_mb < self.min_free_mb:
+                self.low_space = RecordingStopped(
+                    f"free space on the file system of {self.bag.dir} fell below min_free_mb ({self.min_free_mb:g} MB): "
+                    f"{self.free_mb:.1f} MB left; stopped recording ({self.extent()}; the bag is finished)",
+                    EXIT_LOW_SPACE)
+
+    def extent(self) -> str:
+        """'N messages, up to sim time T s': what is whole on disk as of the last flush."""
+        n = self.bag.durable.messages
+        t = _sim_time(self.durable_clock)
+        return f"{n} messages" + (f", up to sim time {t:.3f} s" if t is not None else "")
+
+    def sim_time(self) -> float | None:
+        """Sim time of the last /clock message whole on disk."""
+        return _sim_time(self.durable_clock)
 
     def counts(self) -> dict[str, int]:
         return {t.name: t.count for t in self.topics}
 
     def close(self) -> BagMetadata:
-        """Register topics that got no message (so the bag lists them), add run metadata, finish."""
+        """Register topics that got no message (so the bag lists them), add run metadata, finish.
+
+        StorageError if the file system refuses it (the bag is then recoverable)."""
+        self.flush()
         for t in self.topics:
             if t.channel is None and t.type:
                 t.channel = self._open_channel(t)
@@ -232,16 +321,20 @@ class Recorder:
                 n += 1
         return n
 
-    def run_loop(self, should_stop, max_wait_s: float = 0.05) -> None:
-        """Record until should_stop() is true, then drain what is queued.
+    def run_loop(self, should_stop, max_wait_s: float = 0.05, on_flush: Callable[[], object] | None = None) -> None:
+        """Record until should_stop() is true (or free space falls below min_free_mb), then drain what is queued.
 
         One wait set over all subscriptions (sim_bridge.ros_process.Pump, waiting only): one
         wake-up takes everything queued, where an executor pays its overhead per message.
+        `on_flush()` runs after each flush (the node's status). StorageError (a refused write)
+        ends the loop at once, with nothing drained: nothing more can be written.
         """
         from sim_bridge.ros_process import Pump
 
         pump = None
         while not should_stop():
+            if self.low_space is not None:
+                return  # what is queued now would not fit above min_free_mb: the bag is closed as it is
             now = time.monotonic()
             if now - self._last_graph_poll >= GRAPH_POLL_S and self.resolve_pending():
                 pump = None
@@ -251,6 +344,8 @@ class Recorder:
             self.drain()
             if time.monotonic() - self._last_flush >= self.flush_period:
                 self.flush()
+                if on_flush is not None:
+                    on_flush()
         # Final drain: what DDS already delivered belongs in the bag.
         quiet_since = time.monotonic()
         while time.monotonic() - quiet_since < 0.1:
@@ -275,6 +370,8 @@ class RecordConfig:
     """seconds between chunk flushes: at most this much is lost to a SIGKILL"""
     duration: float = 0.0
     """stop after this many seconds (0: until SIGINT/SIGTERM)"""
+    min_free_mb: float = DEFAULT_MIN_FREE_MB
+    """stop cleanly (exit 4) when the bag's file system has less free space than this, in MB; 0: no check"""
 
 
 def project_facts() -> dict[str, str]:
@@ -306,40 +403,103 @@ class RecorderNode(Node):
     def __init__(self, bag: BagWriter, cfg: RecordConfig) -> None:
         super().__init__("qmlp_recorder", start_parameter_services=False)
         try:
-            self.recorder = Recorder(self, bag, list(cfg.topics), cfg.depth, cfg.flush_period)
+            self.recorder = Recorder(self, bag, list(cfg.topics), cfg.depth, cfg.flush_period,
+                                     min_free_mb=cfg.min_free_mb)
+            from std_msgs.msg import String
+
+            self._String = String
+            self.pub_status = self.create_publisher(String, contract.RECORDER_STATUS, contract.qos("latched"))
         except BaseException:
             self.destroy_node()
             raise
         self.deadline = time.monotonic() + cfg.duration if cfg.duration > 0 else None
         self.meta: BagMetadata | None = None
+        self.stopped: RecordingStopped | None = None
+        """why the recorder stopped by itself (set by run or close); None: it was asked to"""
+        self._next_status = 0.0
+        self.publish_status("recording")
 
+    # --- status -----------------------------------------------------------------------------
+    def status(self, state: str) -> dict[str, Any]:
+        """The /qmlp/recorder_status JSON (module docstring)."""
+        r = self.recorder
+        out: dict[str, Any] = {"state": state, "bag": str(r.bag.dir), "messages": sum(t.count for t in r.topics),
+                               "durable_messages": r.bag.durable.messages, "sim_time": r.sim_time(),
+                               "free_mb": None if r.free_mb is None else round(r.free_mb, 1),
+                               "min_free_mb": r.min_free_mb}
+        if state != "recording":
+            out |= {"reason": str(self.stopped) if self.stopped else "",
+                    "recoverable": bool(self.stopped and self.stopped.recoverable),
+                    "exit_status": self.stopped.exit_status if self.stopped else 0}
+        return out
+
+    def publish_status(self, state: str) -> None:
+        self.pub_status.publish(self._String(data=json.dumps(self.status(state))))
+        self._next_status = time.monotonic() + STATUS_PERIOD_S
+
+    def _on_flush(self) -> None:
+        if time.monotonic() >= self._next_status:
+            self.publish_status("recording")
+
+    # --- the loop and the end ---------------------------------------------------------------
     def run(self) -> int:
         deadline = self.deadline
-        self.recorder.run_loop(lambda: self.stop_requested or (deadline is not None and time.monotonic() >= deadline))
-        return 0
+        try:
+            self.recorder.run_loop(lambda: self.stop_requested or (deadline is not None and time.monotonic() >= deadline),
+                                   on_flush=self._on_flush)
+        except StorageError as e:
+            self.stopped = self._storage_stop(e)
+        if self.stopped is None and self.recorder.low_space is not None:
+            self.stopped = self.recorder.low_space
+        return self.stopped.exit_status if self.stopped else 0
+
+    def _storage_stop(self, e: StorageError) -> RecordingStopped:
+        return RecordingStopped(f"{e} ({self.recorder.extent()}, recoverable with qmlp bag recover {e.bag_dir})",
+                                EXIT_STORAGE_ERROR, recoverable=True)
 
     def close(self) -> None:
-        """Finish the bag (summary, statistics, metadata), whatever happened before."""
+        """Finish the bag (summary, statistics, metadata) if it can still be written; publish the last status.
+
+        A refused write while finishing is a storage stop like one while recording (the bag is then
+        recoverable); either way the file is closed and the last status goes out."""
+        bag = self.recorder.bag
         try:
-            self.meta = self.recorder.close()
+            if bag.failed is None:
+                self.meta = self.recorder.close()
+        except StorageError as e:
+            self.stopped = self._storage_stop(e)
         finally:
-            if not self.recorder.bag.closed:
-                self.recorder.bag.close()
+            bag.discard()  # closes the file if an error left it open (no-op after a close)
+            state = "done" if self.stopped is None else (
+                "low_space" if self.stopped.exit_status == EXIT_LOW_SPACE else "storage_error")
+            self.publish_status(state)
+            from rclpy.duration import Duration
+
+            self.pub_status.wait_for_all_acked(Duration(seconds=1.0))
 
 
 def record(cfg: RecordConfig, ros_args: list[str] | None = None, out=print) -> BagMetadata:
     """Run the recorder until SIGINT/SIGTERM (or cfg.duration); returns the finished bag's metadata.
 
     The one node idiom (sim_bridge.ros_process.run_node); `ros_args`: what follows `--ros-args`.
+    RecordingStopped (its reason and exit status) if it stopped by itself: a full disk, or free
+    space below cfg.min_free_mb (then after the counts of the finished bag are printed).
     """
     from sim_bridge.ros_process import run_node
 
     made: list[RecorderNode] = []
 
     def make() -> RecorderNode:
+        if cfg.min_free_mb > 0 and (free := free_mb(cfg.out)) < cfg.min_free_mb:
+            raise RecordingStopped(f"only {free:.1f} MB free on the file system of {cfg.out}, below min_free_mb "
+                                   f"({cfg.min_free_mb:g} MB): nothing recorded; free space, record elsewhere or "
+                                   f"lower min_free_mb", EXIT_LOW_SPACE)
         run_meta: dict[str, Any] = dict(cfg.meta) | project_facts() | {
             "recorder_started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-        bag = BagWriter(cfg.out, run_metadata=run_meta)
+        try:
+            bag = BagWriter(cfg.out, run_metadata=run_meta)
+        except StorageError as e:
+            raise RecordingStopped(f"{e} (nothing recorded)", EXIT_STORAGE_ERROR) from None
         try:
             node = RecorderNode(bag, cfg)
         except BaseException:
@@ -351,13 +511,18 @@ def record(cfg: RecordConfig, ros_args: list[str] | None = None, out=print) -> B
 
     argv = ["qmlp-record", "--ros-args", *ros_args] if ros_args else ["qmlp-record"]
     run_node(make, lambda node, _: node.run(), argv=argv, close=RecorderNode.close)
-    meta = made[0].meta
+    node = made[0]
+    if node.stopped is not None and node.meta is None:  # the bag could not be finished
+        raise node.stopped
+    meta = node.meta
     assert meta is not None  # close() ran, or its error propagated
-    bag_dir = made[0].recorder.bag.dir
+    bag_dir = node.recorder.bag.dir
     counts = meta.counts()
     width = max((len(k) for k in counts), default=0)
     out(f"{bag_dir}: {meta.message_count} messages, {meta.duration_ns / 1e9:.2f} s")
     for name, n in counts.items():
         out(f"  {name:<{width}}  {n:>9}")
     out("recorded: " + json.dumps({"bag": str(bag_dir), "messages": meta.message_count, "counts": counts}))
+    if node.stopped is not None:  # stopped below min_free_mb: a finished bag, but not the whole run
+        raise node.stopped
     return meta

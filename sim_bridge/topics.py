@@ -30,6 +30,7 @@ PERTURBATIONS = "/qmlp/perturbations"
 BRIDGE_STATUS = "/qmlp/bridge_status"
 ACTIVE_POLICY = "/qmlp/active_policy"
 POLICY_STATUS = "/qmlp/policy_status"
+RECORDER_STATUS = "/qmlp/recorder_status"
 
 # Services of the bridge (stock std_srvs types).
 SRV_RESET = "/qmlp/reset"  # std_srvs/Trigger: new episode, seeded from the `seed` parameter sequence
@@ -90,6 +91,8 @@ TOPICS = (
     TopicSpec(BRIDGE_STATUS, "std_msgs/msg/String", "latched", "1 Hz, on pause and at exit", "JSON counters", "bridge"),
     TopicSpec(ACTIVE_POLICY, "std_msgs/msg/String", "latched", "at start and on every swap", "JSON", "policy node"),
     TopicSpec(POLICY_STATUS, "std_msgs/msg/String", "latched", "1 Hz and at exit", "JSON counters", "policy node"),
+    TopicSpec(RECORDER_STATUS, "std_msgs/msg/String", "latched", "1 Hz and at exit (not recorded)",
+              "JSON: state, messages, sim_time, free_mb; at exit reason and exit_status", "recorder"),
 )
 
 

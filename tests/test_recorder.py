@@ -17,11 +17,14 @@ import pytest
 
 from qmlp_ros.bag import metadata as md
 from qmlp_ros.bag.reader import BagError, iter_messages, read_run_metadata, read_summary
+from qmlp_ros.recorder import default_topics
 from sim_bridge import topics as T
 from tests.ros_helpers import qmlp_cmd, wait_for
 from tests.test_bag import SAMPLE, record_kinds
 
 LOOP = (T.OBSERVATION, T.ACTION, T.STEP, T.JOINT_STATES)
+RECORDED = tuple(t for t in T.TOPICS if t.name in default_topics())
+"""what the recorder records by default: the contract's topics but its own status"""
 
 
 PUBLISHER_DEPTH = 1000
@@ -55,7 +58,7 @@ class Publisher:
         self.node = rclpy.create_node("test_publisher", context=self.ctx, start_parameter_services=False)
         cls = {"sensor_msgs/msg/JointState": JointState, "std_msgs/msg/String": String,
                "rosgraph_msgs/msg/Clock": Clock}
-        self.pubs = {t.name: self.node.create_publisher(cls[t.type], t.name, publisher_qos(t.qos)) for t in T.TOPICS}
+        self.pubs = {t.name: self.node.create_publisher(cls[t.type], t.name, publisher_qos(t.qos)) for t in RECORDED}
         self.sent = dict.fromkeys(self.pubs, 0)
 
     def wait_matched(self, names=LOOP, timeout=20.0):
@@ -179,14 +182,14 @@ def test_record_lockstep_rate_nothing_lost_sigint(procs, publisher, tmp_path):
     sent = {k: v for k, v in publisher.sent.items() if v}
 
     # --- counts: the recorder's own, the file's, metadata.yaml's, all equal what was sent ----
-    assert recorded_line(rec)["counts"] == {t.name: publisher.sent[t.name] for t in T.TOPICS}, \
+    assert recorded_line(rec)["counts"] == {t.name: publisher.sent[t.name] for t in RECORDED}, \
         f"lost at {achieved:.0f} steps/s: {missing_steps(bag, steps=steps)}"
     s = read_summary(bag)
     assert {k: v for k, v in s.counts().items() if v} == sent
     meta = md.load(bag)
     assert meta.counts() == s.counts() and meta.message_count == s.message_count
     assert meta.starting_time_ns == s.start_ns and meta.duration_ns == s.end_ns - s.start_ns
-    assert {t.name for t in s.topics} == {t.name for t in T.TOPICS}  # silent topics are listed too
+    assert {t.name for t in s.topics} == {t.name for t in RECORDED}  # silent topics are listed too
 
     # --- contents, decoded by mcap_ros2 from the bag's own schemas -----------------------------
     seen = {n: [] for n in LOOP}
