@@ -96,11 +96,12 @@ def in_process(policy: Path, steps: int) -> dict:
 def ros_run(policy: Path, tmp: Path, name: str, episodes: int, record: bool, mode: str = "lockstep",
             rate_factor: float = 1.0, max_steps: int = 1000) -> dict:
     from qmlp_ros.bag.analysis import analyze
-    from qmlp_ros.launcher import SimConfig, run_sim
+    from qmlp_ros.launcher import SimConfig, bridge_config, run_sim
     from sim_bridge import topics as T
 
     bag = tmp / name if record else None
-    res = run_sim(SimConfig(env=ENV, policy=str(policy), episodes=episodes, mode=mode, rate_factor=rate_factor,
+    res = run_sim(SimConfig(env=ENV, policy=str(policy),
+                            bridge=bridge_config(episodes=episodes, mode=mode, rate_factor=rate_factor),
                             bag=str(bag) if bag else None, max_episode_steps=max_steps, timeout=600,
                             log_dir=str(tmp / f"{name}-logs")))
     out = {"ok": res.ok, "failures": res.failures, "steps_per_s_bridge": res.steps_per_s,

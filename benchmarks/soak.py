@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--steps ({args.steps}) must be a multiple of --episode-steps ({args.episode_steps})")
     episodes = args.steps // args.episode_steps
 
-    from qmlp_ros.launcher import SimConfig, SimRun
+    from qmlp_ros.launcher import SimConfig, SimRun, bridge_config
     from qmlp_ros.testing import leased_domain
     from sim_bridge.ros_process import ensure_local_discovery
 
@@ -135,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     bag = tmp / "bag"
     try:
         with leased_domain() as domain:
-            cfg = SimConfig(env=ENV, policy=str(POLICY), episodes=episodes, mode="lockstep", bag=str(bag),
+            cfg = SimConfig(env=ENV, policy=str(POLICY), bridge=bridge_config(episodes=episodes, mode="lockstep"),
+                            bag=str(bag),
                             max_episode_steps=args.episode_steps, timeout=args.timeout, log_dir=str(tmp / "logs"))
             t0 = time.monotonic()
             ends: list[float] = []  # monotonic time of each episode end

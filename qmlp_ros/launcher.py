@@ -19,6 +19,7 @@ reaches only the launcher, which stops them in order, by PID.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import json
 import os
@@ -30,24 +31,40 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from sim_bridge.params import BridgeConfig, changed, config_from_values, perturbations
 from sim_bridge.ros_process import PARENT_PID_VAR, child_env, ensure_local_discovery
 
-PERTURBATION_PARAMS = ("action_noise", "obs_noise", "obs_latency_steps", "action_latency_steps", "drop_prob",
-                       "period_jitter", "mass_scale", "friction_scale", "gear_scale", "perturb_seed")
+SIM_WATCHDOG_TIMEOUT_S = 1.0
+"""`qmlp sim`'s watchdog_timeout, on purpose longer than the bridge's own 0.5 s (BridgeConfig).
+The bridge alone is driven by a policy or a test that answers within milliseconds; `qmlp sim`
+runs three processes (bridge, policy node, recorder writing MCAP) beside the launcher's monitor,
+usually on a shared machine, where a part can be descheduled for most of a second (a 0.8 s
+recorder stall was measured on a loaded 2-core machine, commit 7ebd57f). A lockstep run is meant
+to be deterministic: a watchdog step there puts a safe action into the episode. `qmlp sim` has
+used 1.0 s since it was written; a user's `--watchdog-timeout` overrides it."""
+
+SIM_BRIDGE = BridgeConfig(episodes=3, watchdog_timeout=SIM_WATCHDOG_TIMEOUT_S)
+"""The bridge settings of a SimConfig (and so of `qmlp sim`) unless told otherwise: the bridge's
+own defaults (sim_bridge.params.BridgeConfig), but `episodes` 3 (a run ends) and
+`watchdog_timeout` SIM_WATCHDOG_TIMEOUT_S. `wait_for_recorder` and `wait_for_event_subscribers`
+are set by the launcher itself (part_commands)."""
+
+
+def bridge_config(**values) -> BridgeConfig:
+    """SIM_BRIDGE with these fields changed, converted and type-checked as the bridge does
+    (sim_bridge.params.config_from_values: lists for ranges are fine; ValueError names a bad value)."""
+    return config_from_values(values, SIM_BRIDGE) if values else SIM_BRIDGE
 
 
 @dataclass(frozen=True)
 class SimConfig:
     env: str
     policy: str
-    episodes: int = 3
-    mode: str = "lockstep"
-    seed: int = 0
+    bridge: BridgeConfig = SIM_BRIDGE
+    """the bridge's settings: mode, seed, episodes, rate_factor, watchdog_timeout, perturbations, ...
+    (`bridge_config(...)` makes one from SIM_BRIDGE)"""
     bag: str | None = None
     """bag directory; None: no recording"""
-    rate_factor: float = 1.0
-    watchdog_timeout: float = 1.0
-    perturbations: dict = field(default_factory=dict)
     max_episode_steps: int = 0
     """time limit per episode, 0 = the env's own"""
     timeout: float = 600.0
@@ -96,6 +113,15 @@ def _param(v) -> str:
     return str(v)
 
 
+def run_metadata(cfg: SimConfig) -> dict:
+    """What the recorder writes as the run's settings (`--meta`): perturbations as the JSON of those
+    that differ from the bridge's defaults."""
+    b = cfg.bridge
+    return {"env": cfg.env, "seed": b.seed, "mode": b.mode, "episodes": b.episodes, "rate_factor": b.rate_factor,
+            "watchdog_timeout": b.watchdog_timeout, "policy": cfg.policy,
+            "perturbations": json.dumps(perturbations(b), sort_keys=True)}
+
+
 def part_commands(cfg: SimConfig, meta: dict) -> dict[str, list[str]]:
     """argv of each part (python -m qmlp_ros ...), in start order."""
     py = [sys.executable, "-m", "qmlp_ros"]
@@ -110,13 +136,12 @@ def part_commands(cfg: SimConfig, meta: dict) -> dict[str, list[str]]:
         out["policy_node"] += ["--policy-dir", cfg.policy_dir]
     if cfg.bag:  # the bridge cannot see whether the recorder hears the actions: the policy node waits for it
         out["policy_node"] += ["--wait-for-action-subscribers", "2"]
-    params = {"mode": cfg.mode, "seed": cfg.seed, "episodes": cfg.episodes, "rate_factor": float(cfg.rate_factor),
-              "watchdog_timeout": float(cfg.watchdog_timeout), "wait_for_recorder": bool(cfg.bag),
-              # the launcher's monitor (and the recorder) must hear the episode events of even a short run
-              "wait_for_event_subscribers": 2 if cfg.bag else 1}
-    if cfg.max_episode_steps:
-        params["max_episode_steps"] = cfg.max_episode_steps
-    params.update(cfg.perturbations)
+    bridge_cfg = dataclasses.replace(
+        cfg.bridge, wait_for_recorder=bool(cfg.bag),
+        # the launcher's monitor (and the recorder) must hear the episode events of even a short run
+        wait_for_event_subscribers=2 if cfg.bag else 1)
+    params: dict = {"max_episode_steps": cfg.max_episode_steps} if cfg.max_episode_steps else {}
+    params |= changed(bridge_cfg)  # every setting that is not the bridge's own default
     bridge = py + ["bridge", "--env", cfg.env, "--ros-args"]
     for k, v in params.items():
         bridge += ["-p", f"{k}:={_param(v)}"]
@@ -224,10 +249,7 @@ class SimRun:
         ensure_local_discovery()
         self.cfg = cfg
         self.on_fault = on_fault
-        self.meta = dict(meta or {}) | {
-            "env": cfg.env, "seed": cfg.seed, "mode": cfg.mode, "episodes": cfg.episodes,
-            "rate_factor": cfg.rate_factor, "watchdog_timeout": cfg.watchdog_timeout, "policy": cfg.policy,
-            "perturbations": json.dumps(cfg.perturbations, sort_keys=True)}
+        self.meta = dict(meta or {}) | run_metadata(cfg)
         self.log_dir = Path(cfg.log_dir or (Path(cfg.bag).parent / f".{Path(cfg.bag).name}-logs" if cfg.bag else
                                             Path(os.environ.get("TMPDIR", "/tmp")) / f"qmlp-sim-{os.getpid()}"))
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -390,8 +412,8 @@ class SimRun:
         # the bridge's own clock: env steps over wall seconds since its first episode began
         sps = st["steps"] / st["elapsed_s"] if st.get("elapsed_s") and st.get("steps") else None
         episodes = [{k: v for k, v in e.items() if not k.startswith("_")} for e in self.episode_ends]
-        if not failures and len(episodes) < cfg.episodes:
-            failures.append(f"{len(episodes)} of {cfg.episodes} episodes reported")
+        if not failures and len(episodes) < cfg.bridge.episodes:
+            failures.append(f"{len(episodes)} of {cfg.bridge.episodes} episodes reported")
         return SimResult(not failures, episodes, sps, self.monitor.policy_status, self.monitor.bridge_status,
                          cfg.bag, failures, dict(self.logs), faults)
 

@@ -257,7 +257,7 @@ def check_parity(cfg: ParityConfig) -> ParityReport:
     from sim_bridge.envs import env_info
     from training.evaluate import run_episodes
 
-    from .launcher import SimConfig, run_sim
+    from .launcher import SimConfig, bridge_config, run_sim
 
     env = cfg.env or load_policy(cfg.policy).card.env_id
     info = env_info(env)
@@ -277,8 +277,9 @@ def check_parity(cfg: ParityConfig) -> ParityReport:
     # --- the ROS loop, recorded -------------------------------------------------------------------
     with tempfile.TemporaryDirectory(prefix="qmlp-parity-") as tmp:
         bag = cfg.bag or str(Path(tmp) / "bag")
-        res = run_sim(SimConfig(env=env, policy=str(Path(cfg.policy).resolve()), episodes=cfg.episodes,
-                                mode="lockstep", seed=cfg.seed, bag=bag, max_episode_steps=cfg.max_episode_steps,
+        res = run_sim(SimConfig(env=env, policy=str(Path(cfg.policy).resolve()),
+                                bridge=bridge_config(episodes=cfg.episodes, mode="lockstep", seed=cfg.seed),
+                                bag=bag, max_episode_steps=cfg.max_episode_steps,
                                 timeout=cfg.timeout, log_dir=str(Path(tmp) / "logs")),
                       meta={"policy_sha256": pol.sha256, "purpose": "check-parity"})
         by_ep = {int(e["episode"]): e for e in res.episodes}

@@ -120,13 +120,14 @@ def run_cell(cell: Cell, root: Path, episodes: int, seed: int, max_episode_steps
              timeout: float = 900.0) -> CellResult:
     """One loop run of one cell, recorded; its returns recomputed from the bag."""
     from .bag.analysis import analyze
-    from .launcher import SimConfig, run_sim
+    from .launcher import SimConfig, bridge_config, run_sim
 
     bag = root / "bags" / cell.run_name / cell.name
     bag.parent.mkdir(parents=True, exist_ok=True)
-    res = run_sim(SimConfig(env=cell.env, policy=str(Path(cell.policy).resolve()), episodes=episodes, seed=seed,
-                            bag=str(bag), perturbations=cell.perturbations(), max_episode_steps=max_episode_steps,
-                            timeout=timeout), meta={"purpose": "robustness", "cell": cell.name})
+    res = run_sim(SimConfig(env=cell.env, policy=str(Path(cell.policy).resolve()),
+                            bridge=bridge_config(episodes=episodes, seed=seed, **cell.perturbations()),
+                            bag=str(bag), max_episode_steps=max_episode_steps, timeout=timeout),
+                  meta={"purpose": "robustness", "cell": cell.name})
     if not res.ok:
         raise CellFailed(f"{cell.run_name} {cell.name}: " + "; ".join(res.failures))
     a = analyze(bag)

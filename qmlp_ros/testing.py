@@ -31,7 +31,7 @@ Register the plugin once (in a conftest.py: `pytest_plugins = ["qmlp_ros.pytest_
 `mode` ("lockstep" or "realtime"), `seed`, `max_episode_steps`, `rate_factor`,
 `watchdog_timeout`, `timeout`, `policy_dir` (the policy node's), `keep_going` (a dead part is
 a fault, not the end: SimConfig.keep_going), and perturbations as keywords or as a dict
-(`perturbations={...}`) with the bridge's parameter names (qmlp_ros.launcher.PERTURBATION_PARAMS:
+(`perturbations={...}`) with the bridge's parameter names (sim_bridge.params.PERTURBATIONS:
 action_noise, obs_noise, obs_latency_steps, action_latency_steps, drop_prob, ...). A run that
 fails (a part crashed, fewer episodes than asked, timeout) fails the test with the parts' log
 tails, unless `check=False`. Bags go to the test's tmp_path. Every part still running at
@@ -55,7 +55,9 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
-from .launcher import PERTURBATION_PARAMS, SimConfig, SimResult, SimRun
+from sim_bridge.params import PERTURBATIONS
+
+from .launcher import SIM_WATCHDOG_TIMEOUT_S, SimConfig, SimResult, SimRun, bridge_config
 
 LOG_TAIL_CHARS = 2000
 LOCK_DIR = Path(os.environ.get("QMLP_DOMAIN_LOCKS", "/tmp/qmlp-ros-domain-locks"))
@@ -173,23 +175,25 @@ class ClosedLoop:
         self.running: list[RunningLoop] = []
 
     def start(self, policy: str | Path, env: str | None = None, *, episodes: int = 1, mode: str = "lockstep",
-              seed: int = 0, max_episode_steps: int = 0, rate_factor: float = 1.0, watchdog_timeout: float = 1.0,
+              seed: int = 0, max_episode_steps: int = 0, rate_factor: float = 1.0,
+              watchdog_timeout: float = SIM_WATCHDOG_TIMEOUT_S,
               perturbations: dict | None = None, timeout: float = 300.0, check: bool = True,
               policy_dir: str | Path | None = None, keep_going: bool = False, **perturbation_kw) -> RunningLoop:
         """Start recorder, policy node and bridge; return at once (see the module docstring)."""
         pert = dict(perturbations or {}) | perturbation_kw
-        unknown = sorted(set(pert) - set(PERTURBATION_PARAMS))
+        unknown = sorted(set(pert) - set(PERTURBATIONS))
         if unknown:
-            raise TypeError(f"unknown perturbation(s) {unknown}; the bridge knows {list(PERTURBATION_PARAMS)}")
+            raise TypeError(f"unknown perturbation(s) {unknown}; the bridge knows {list(PERTURBATIONS)}")
         if env is None:
             from policies.policy_file import load_policy
 
             env = load_policy(policy).card.env_id
         n = len(self.running)
         bag = self.tmp_path / f"loop{n}-bag"
-        cfg = SimConfig(env=env, policy=str(Path(policy).resolve()), episodes=episodes, mode=mode, seed=seed,
-                        bag=str(bag), rate_factor=rate_factor, watchdog_timeout=watchdog_timeout,
-                        perturbations=pert, max_episode_steps=max_episode_steps, timeout=timeout,
+        bridge = bridge_config(episodes=episodes, mode=mode, seed=seed, rate_factor=rate_factor,
+                               watchdog_timeout=watchdog_timeout, **pert)
+        cfg = SimConfig(env=env, policy=str(Path(policy).resolve()), bridge=bridge, bag=str(bag),
+                        max_episode_steps=max_episode_steps, timeout=timeout,
                         log_dir=str(self.tmp_path / f"loop{n}-logs"),
                         policy_dir=str(policy_dir) if policy_dir else None, keep_going=keep_going)
         loop = RunningLoop(SimRun(cfg, meta={"purpose": "scenario test"}), bag, check)

@@ -9,6 +9,8 @@ import sys
 import warnings
 from dataclasses import dataclass
 
+from .perturb import mujoco_model
+
 PAPER_ENVS = ("Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Humanoid-v5", "Walker2d-v5", "BipedalWalker-v3")
 
 
@@ -26,6 +28,8 @@ class EnvInfo:
     dt: float | None
     """seconds of simulated time per env step (MuJoCo: frame_skip * timestep), if known"""
     max_episode_steps: int | None
+    mujoco: bool = False
+    """a MuJoCo env (dynamics perturbations apply)"""
 
 
 @contextlib.contextmanager
@@ -94,6 +98,7 @@ def info_of(env, env_id: str) -> EnvInfo:
         [float(x) for x in env.action_space.high],
         float(dt) if dt else None,
         getattr(spec, "max_episode_steps", None),
+        mujoco_model(env) is not None,
     )
 
 

@@ -69,34 +69,37 @@ messages between DDS and it, steps the core and publishes.
   bounds, applied, FLAG_CLIPPED, counted. Nothing non-finite reaches MuJoCo.
 
 ## Parameters (all changeable at runtime unless marked; a bad value is refused with the reason)
-| name                 | type         | default     | unit / meaning |
-|----------------------|--------------|-------------|----------------|
-| env                  | string       | --env       | Gymnasium env id (read-only) |
-| max_episode_steps    | int          | 0           | time limit, 0 = the env's own (read-only) |
-| mode                 | string       | lockstep    | lockstep or realtime |
-| seed                 | int          | 0           | seed of the next episode; then seed + 1, ... |
-| episodes             | int          | 0           | exit 0 after this many complete episodes, 0 = forever |
-| rate_factor          | double       | 1.0         | realtime: wall s per step = dt x rate_factor |
-| watchdog_timeout     | double       | 0.5         | wall seconds |
-| safe_action          | double[]     | zeros       | within the action bounds |
-| action_noise         | double       | 0.0         | sigma, paper's semantics (noise.py) |
-| obs_noise            | double       | 0.0         | sigma, paper's semantics (noise.py) |
-| obs_latency_steps    | int          | 0           | env steps |
-| action_latency_steps | int          | 0           | env steps |
-| obs_latency_ms       | double       | 0.0         | ms of sim time, added, rounded to steps |
-| action_latency_ms    | double       | 0.0         | ms of sim time, added, rounded to steps |
-| drop_prob            | double       | 0.0         | probability an observation is lost |
-| period_jitter        | double       | 0.0         | realtime: fraction of a period, U(-j, j) |
-| mass_scale           | double[2]    | [1.0, 1.0]  | [lo, hi], drawn per episode at reset |
-| friction_scale       | double[2]    | [1.0, 1.0]  | [lo, hi], drawn per episode at reset |
-| gear_scale           | double[2]    | [1.0, 1.0]  | [lo, hi], drawn per episode at reset |
-| perturb_seed         | int          | 0           | seed of dynamics, drop and jitter draws |
-| pause_step_count     | int          | 1           | steps per /qmlp/step_once |
-| wait_for_policy      | bool         | true        | at start, wait for a policy's endpoints (read at start) |
-| wait_for_recorder    | bool         | false       | at start, also wait for a second subscriber of every per-step topic (qmlp sim sets it when recording) |
-| wait_for_event_subscribers | int    | 0           | at start, also wait until /qmlp/episode has this many subscribers (qmlp sim: its monitor + the recorder) |
+<!-- params:begin (written from sim_bridge/params.py by `python -m sim_bridge.params`; tests/test_core_params.py keeps it equal) -->
+| parameter | type | default | meaning |
+|---|---|---|---|
+| `env` | string | `--env` | Gymnasium env id (read-only) |
+| `max_episode_steps` | int | 0 | time limit in steps, 0 = the env's own (read-only) |
+| `mode` | string | lockstep | `lockstep`: publish an observation, wait for the action answering it, step (deterministic). `realtime`: step every env dt x rate_factor wall seconds with the latest action (zero-order hold). |
+| `seed` | int | 0 | seed of the next episode; episode i after it is seeded seed + i (setting it restarts the sequence) |
+| `episodes` | int | 0 | exit (status 0) after this many complete episodes; 0 = run forever |
+| `rate_factor` | double | 1.0 | realtime: wall seconds per env step = env dt x rate_factor (1 = real time, 0.1 = 10x faster) |
+| `watchdog_timeout` | double | 0.5 | wall seconds without a valid action before the safe action is applied (both modes) |
+| `safe_action` | double[] | [] | action applied by the watchdog, at episode start under action latency, and for dropped observations with nothing to hold; within the bounds; empty = zeros (clipped into the bounds) |
+| `action_noise` | double | 0.0 | sigma of the paper's action noise: a' = clip(a + clip(N(0, sigma), -0.5, 0.5), low, high) |
+| `obs_noise` | double | 0.0 | sigma of the paper's observation noise: s' = s + clip(N(0, sigma), -0.5, 0.5) |
+| `obs_latency_steps` | int | 0 | observation latency in env steps: the observation sent after step t is the one from step t - k |
+| `action_latency_steps` | int | 0 | action latency in env steps: the action applied at step t is the one chosen at step t - k |
+| `obs_latency_ms` | double | 0.0 | more observation latency, in ms of sim time, rounded to whole env steps |
+| `action_latency_ms` | double | 0.0 | more action latency, in ms of sim time, rounded to whole env steps |
+| `drop_prob` | double | 0.0 | probability that an observation message is lost (not published); its step holds the last action |
+| `period_jitter` | double | 0.0 | realtime: each tick moves by U(-j, j) periods from its nominal time, j in [0, 0.5) |
+| `mass_scale` | double[2] | [1.0, 1.0] | [lo, hi]: body masses and inertias scaled by U(lo, hi), drawn per episode at reset (MuJoCo envs) |
+| `friction_scale` | double[2] | [1.0, 1.0] | [lo, hi]: geom friction scaled by U(lo, hi), drawn per episode at reset (MuJoCo envs) |
+| `gear_scale` | double[2] | [1.0, 1.0] | [lo, hi]: actuator gear (strength) scaled by U(lo, hi), drawn per episode at reset (MuJoCo envs) |
+| `perturb_seed` | int | 0 | seed of the perturbation draws (dynamics, drops, jitter), combined with each episode's seed |
+| `pause_step_count` | int | 1 | steps that one /qmlp/step_once call advances while paused |
+| `wait_for_policy` | bool | true | at start, wait until /qmlp/observation has a subscriber and /qmlp/action a publisher (both modes), so the first observations are not lost to DDS discovery |
+| `wait_for_recorder` | bool | false | at start, also wait until every per-step topic (/clock, /joint_states, /qmlp/observation, /qmlp/step) has a subscriber besides the policy: set by `qmlp sim` when it records, so the recording starts with the first message |
+| `wait_for_event_subscribers` | int | 0 | at start, also wait until /qmlp/episode has this many subscribers: `qmlp sim` sets it so that its own monitor (and the recorder) hear every episode event of a short run |
+<!-- params:end -->
 Noise sigmas, latency, drop and jitter act from the next step; dynamics ranges and
 perturb_seed from the next reset; mode and rate_factor restart the realtime schedule.
+`qmlp sim` starts the bridge with some of these set otherwise (qmlp_ros/launcher.py, SIM_BRIDGE).
 
 ## Services (std_srvs)
 | name            | type    | what |
@@ -134,8 +137,7 @@ from . import topics as T
 from .core import SimCore, episode_seed
 from .envs import EnvError
 from .joints import joint_reader
-from .params import FIELDS, BridgeConfig, EnvLimits, config_from_values, effective_latency, problems
-from .perturb import mujoco_model
+from .params import FIELDS, START_PARAMS, BridgeConfig, EnvLimits, config_from_values, effective_latency, problems
 from .ros_process import Pump, RosArgsError, run_node
 from .stepper import NO_STAMP, Decision, Kind, Stepper, Verdict
 
@@ -170,11 +172,12 @@ class BridgeNode(Node):
     def __init__(self, env_id: str, max_episode_steps: int = 0, **node_kwargs) -> None:
         super().__init__(NODE_NAME, **node_kwargs)
         # --- the env: read-only parameters, then the core ---------------------------------
+        doc = {p.name: p.doc for p in START_PARAMS}
         try:
             env_id = self.declare_parameter("env", env_id, ParameterDescriptor(
-                read_only=True, description="Gymnasium env id")).value
+                read_only=True, description=doc["env"])).value
             max_steps = self.declare_parameter("max_episode_steps", int(max_episode_steps), ParameterDescriptor(
-                read_only=True, description="time limit in steps, 0 = the env's own")).value
+                read_only=True, description=doc["max_episode_steps"])).value
         except InvalidParameterTypeException as e:
             raise BridgeError(f"{e}: env is a string, max_episode_steps an integer") from None
 
@@ -186,8 +189,7 @@ class BridgeNode(Node):
         if not info.dt:
             raise BridgeError(f"env {env_id!r} does not report its dt; the bridge needs it for the sim clock")
         self.dt_ns = int(round(info.dt * 1e9))
-        self.limits = EnvLimits(info.act_dim, tuple(info.action_low), tuple(info.action_high), info.dt,
-                                mujoco_model(self.core.env) is not None)
+        self.limits = EnvLimits.of(info)
 
         # --- parameters ---------------------------------------------------------------------
         self.cfg = self._declare_config()

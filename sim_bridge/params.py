@@ -1,8 +1,13 @@
 """The bridge's parameters: one typed, frozen config, converted and checked here (no ROS).
 
-The node declares one ROS parameter per field (the docstring under each field is its
-description), converts what `--ros-args -p` or a SetParameters call gives with
-`config_from_values`, and refuses a change whose `problems` list is not empty.
+`BridgeConfig` is the only definition of a bridge setting: its name, type, default and
+meaning (the docstring under the field). Everything else is derived from it:
+- the node declares one ROS parameter per field, with the docstring as its description,
+  converts what `--ros-args -p` or a SetParameters call gives with `config_from_values`,
+  and refuses a change whose `problems` list is not empty;
+- `qmlp sim` has one flag per field (qmlp_ros/cli/sim_cmd.py), checked by the same `problems`;
+- the parameter tables of the node's docstring and of README.md are `markdown_table()`
+  (`python -m sim_bridge.params` prints it; tests keep both equal to it).
 Numbers are accepted as int or float (`-p rate_factor:=1` works).
 """
 
@@ -10,18 +15,21 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
 from .perturb import DynamicsRanges, check_jitter, check_probability, check_range, latency_steps
 
-MODES = ("lockstep", "realtime")
+Mode = Literal["lockstep", "realtime"]
+MODES: tuple[str, ...] = typing.get_args(Mode)
 
 
 @dataclass(frozen=True)
 class BridgeConfig:
-    mode: str = "lockstep"
+    mode: Mode = "lockstep"
     """`lockstep`: publish an observation, wait for the action answering it, step (deterministic).
     `realtime`: step every env dt x rate_factor wall seconds with the latest action (zero-order hold)."""
     seed: int = 0
@@ -78,6 +86,72 @@ class BridgeConfig:
 
 
 FIELDS = {f.name: f for f in dataclasses.fields(BridgeConfig)}
+PERTURBATIONS = ("action_noise", "obs_noise", "obs_latency_steps", "action_latency_steps", "obs_latency_ms",
+                 "action_latency_ms", "drop_prob", "period_jitter", "mass_scale", "friction_scale", "gear_scale",
+                 "perturb_seed")
+"""the sim-to-real fields (published on /qmlp/perturbations; `qmlp sim`'s "perturbations" flags and run metadata)"""
+
+
+@dataclass(frozen=True)
+class StartParam:
+    """A read-only bridge parameter that is not a BridgeConfig field: it chooses the env at start."""
+
+    name: str
+    type: str
+    default: str
+    doc: str
+
+
+START_PARAMS = (
+    StartParam("env", "string", "`--env`", "Gymnasium env id (read-only)"),
+    StartParam("max_episode_steps", "int", "0", "time limit in steps, 0 = the env's own (read-only)"),
+)
+
+
+def perturbations(cfg: BridgeConfig) -> dict:
+    """The perturbation fields of `cfg` that differ from the bridge's defaults, JSON-ready (lists for ranges)."""
+    base = BridgeConfig()
+    return {k: list(v) if isinstance(v, tuple) else v for k in PERTURBATIONS
+            if (v := getattr(cfg, k)) != getattr(base, k)}
+
+
+def changed(cfg: BridgeConfig, base: BridgeConfig | None = None) -> dict:
+    """The fields of `cfg` that differ from `base` (default: the bridge's defaults), in field order."""
+    base = base or BridgeConfig()
+    return {k: getattr(cfg, k) for k in FIELDS if getattr(cfg, k) != getattr(base, k)}
+
+
+# --- the parameter table -----------------------------------------------------------------------
+def ros_type(name: str) -> str:
+    """The ROS parameter type of a field, as the tables write it."""
+    tp = typing.get_type_hints(BridgeConfig)[name]
+    if typing.get_origin(tp) is Literal:
+        return "string"
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        return "double[]" if args[-1] is Ellipsis else f"double[{len(args)}]"
+    return {bool: "bool", int: "int", float: "double", str: "string"}[tp]
+
+
+def format_default(value) -> str:
+    """A default as the tables (and `-p name:=value`) write it."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, tuple):
+        return "[" + ", ".join(format_default(v) for v in value) + "]"
+    return str(value)
+
+
+def markdown_table() -> str:
+    """The bridge's parameter table (node docstring, README), written from START_PARAMS and BridgeConfig."""
+    from qmlp_common.field_docs import field_docs
+
+    docs = field_docs(BridgeConfig)
+    rows = ["| parameter | type | default | meaning |", "|---|---|---|---|"]
+    rows += [f"| `{p.name}` | {p.type} | {p.default} | {p.doc} |" for p in START_PARAMS]
+    rows += [f"| `{name}` | {ros_type(name)} | {format_default(f.default)} | {docs[name]} |"
+             for name, f in FIELDS.items()]
+    return "\n".join(rows)
 
 
 @dataclass(frozen=True)
@@ -89,6 +163,11 @@ class EnvLimits:
     high: tuple[float, ...]
     dt: float | None
     mujoco: bool
+
+    @classmethod
+    def of(cls, info) -> EnvLimits:
+        """From a sim_bridge.envs.EnvInfo."""
+        return cls(info.act_dim, tuple(info.action_low), tuple(info.action_high), info.dt, info.mujoco)
 
 
 def _kind(v) -> str:
@@ -203,3 +282,7 @@ def effective_latency(cfg: BridgeConfig, dt: float | None) -> tuple[int, int]:
     """(observation, action) latency in whole env steps."""
     return (latency_steps(cfg.obs_latency_steps, cfg.obs_latency_ms, dt),
             latency_steps(cfg.action_latency_steps, cfg.action_latency_ms, dt))
+
+
+if __name__ == "__main__":
+    print(markdown_table())

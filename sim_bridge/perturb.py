@@ -42,8 +42,8 @@ def check_range(value, name: str) -> Range:
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a list [lo, hi] of two numbers, got {value!r}") from None
     if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= hi):
-        raise ValueError(f"{name} must be [lo, hi] with 0 < lo <= hi, got [{lo:g}, {hi:g}]; "
-                         f"e.g. {name}:='[0.8, 1.2]', or [1.0, 1.0] for none")
+        raise ValueError(f"{name} must be [lo, hi] with 0 < lo <= hi, got [{lo:g}, {hi:g}] "
+                         f"(e.g. [0.8, 1.2]; [1.0, 1.0] for none)")
     return lo, hi
 
 

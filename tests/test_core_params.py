@@ -8,7 +8,19 @@ from pathlib import Path
 import pytest
 
 from qmlp_common.field_docs import field_docs
-from sim_bridge.params import FIELDS, BridgeConfig, EnvLimits, config_from_values, problems
+from sim_bridge.params import (
+    FIELDS,
+    PERTURBATIONS,
+    BridgeConfig,
+    EnvLimits,
+    changed,
+    config_from_values,
+    format_default,
+    markdown_table,
+    perturbations,
+    problems,
+    ros_type,
+)
 
 ENV = EnvLimits(act_dim=2, low=(-1.0, -1.0), high=(1.0, 1.0), dt=0.05, mujoco=True)
 
@@ -57,9 +69,39 @@ def test_dynamics_refused_without_mujoco():
     assert problems(config_from_values({"friction_scale": [0.5, 1.5]}), box2d)
 
 
+def marked_table(text: str) -> str:
+    """The text between the <!-- params:begin ... --> and <!-- params:end --> lines."""
+    begin = text.index("\n", text.index("<!-- params:begin")) + 1
+    return text[begin:text.index("<!-- params:end -->")].strip()
+
+
 def test_every_parameter_documented_in_the_node_manual():
     docs = field_docs(BridgeConfig)
     assert set(docs) == set(FIELDS)
     manual = (Path(__file__).parents[1] / "sim_bridge" / "node.py").read_text()
+    assert marked_table(manual) == markdown_table(), "regenerate it: python -m sim_bridge.params"
     for name in FIELDS:
-        assert re.search(rf"^\| {name} +\|", manual, re.M), f"{name} missing from node.py's parameter table"
+        assert f"| `{name}` | {ros_type(name)} | {format_default(FIELDS[name].default)} | {docs[name]} |" in manual
+
+
+def test_table_types_and_defaults():
+    assert [ros_type(k) for k in ("mode", "seed", "rate_factor", "safe_action", "mass_scale", "wait_for_policy")] == \
+        ["string", "int", "double", "double[]", "double[2]", "bool"]
+    assert [format_default(v) for v in ("lockstep", 0.5, (), (1.0, 1.0), True)] == \
+        ["lockstep", "0.5", "[]", "[1.0, 1.0]", "true"]
+
+
+def test_perturbations_and_changed_fields():
+    cfg = config_from_values({"obs_latency_ms": 20, "mass_scale": [0.9, 1.1], "seed": 3, "drop_prob": 0.0})
+    assert perturbations(cfg) == {"obs_latency_ms": 20.0, "mass_scale": [0.9, 1.1]}
+    assert changed(cfg) == {"seed": 3, "obs_latency_ms": 20.0, "mass_scale": (0.9, 1.1)}
+    assert set(PERTURBATIONS) <= set(FIELDS)
+    assert {"obs_latency_ms", "action_latency_ms"} <= set(PERTURBATIONS)
+
+
+def test_limits_of_an_env_info():
+    from sim_bridge.envs import env_info
+
+    lim = EnvLimits.of(env_info("Pendulum-v1"))
+    assert (lim.act_dim, lim.low, lim.high, lim.mujoco) == (1, (-2.0,), (2.0,), False)
+    assert problems(config_from_values({"gear_scale": [0.5, 1.5]}), lim)

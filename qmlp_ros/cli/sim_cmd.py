@@ -5,43 +5,57 @@ failed (each failure is printed as `FAILED: ...`). A policy node or recorder tha
 ends the run at once, unless --keep-going: then it is reported (`FAULT: ...`, and under
 "faults" with --json), the bridge finishes its episodes on its watchdog's safe action, and
 the exit status is 0 if it completes them.
+
+The bridge's settings are flags named after its parameters (`--watchdog-timeout` sets
+`watchdog_timeout`), made from sim_bridge.params.BridgeConfig and checked by its `problems`;
+their defaults are qmlp_ros.launcher.SIM_BRIDGE's, which differ from the bridge's own in
+`episodes` and `watchdog_timeout` (said in each flag's help).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
+from typing import Any
 
 from .common import print_json
-from .dataclass_args import DefaultsHelpFormatter
+from .dataclass_args import DefaultsHelpFormatter, add_dataclass_args, given_args
 from .errors import CLIError
+
+NOT_FLAGS = ("pause_step_count", "wait_for_policy", "wait_for_recorder", "wait_for_event_subscribers")
+"""bridge fields without a `qmlp sim` flag: the launcher sets the wait_for_* itself; step_once is not offered"""
+
+
+def _bridge_flag_notes() -> dict[str, str]:
+    """What qmlp sim's help adds to a field's docstring: where its default is not the bridge's."""
+    from qmlp_ros.launcher import SIM_BRIDGE
+    from sim_bridge.params import BridgeConfig, changed
+
+    own = BridgeConfig()
+    notes = {k: f"[qmlp sim's default; the bridge's own: {getattr(own, k)}]" for k in changed(SIM_BRIDGE)}
+    notes["episodes"] = f"[qmlp sim: at least 1; the bridge's own default: {own.episodes}]"
+    notes["watchdog_timeout"] = (f"[qmlp sim's default is longer than the bridge's own {own.watchdog_timeout} s: "
+                                 "three processes share the machine; qmlp_ros.launcher.SIM_WATCHDOG_TIMEOUT_S]")
+    return notes
 
 
 def register(sub) -> None:
     p = sub.add_parser("sim", help="closed-loop run: bridge + policy node + recorder", description=__doc__,
                        formatter_class=DefaultsHelpFormatter)
+    from qmlp_ros.launcher import SIM_BRIDGE
+    from sim_bridge.params import FIELDS, PERTURBATIONS, BridgeConfig
+
     p.add_argument("--env", default="HalfCheetah-v5", help="Gymnasium env id")
     p.add_argument("--policy", help="policy file (default: the shipped policy for --env)")
-    p.add_argument("--episodes", type=int, default=3, help="episodes to run")
-    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
-                   help="lockstep: each step waits for its action (deterministic); realtime: wall-clock schedule")
-    p.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i")
+    # --- the bridge's settings: one flag per BridgeConfig field ---------------------------------
+    kw: dict[str, Any] = {"defaults": SIM_BRIDGE, "notes": _bridge_flag_notes(),
+                          "metavars": {k: ("LO", "HI") for k in ("mass_scale", "friction_scale", "gear_scale")}}
+    add_dataclass_args(p, BridgeConfig, only=tuple(k for k in FIELDS if k not in PERTURBATIONS + NOT_FLAGS), **kw)
     p.add_argument("--max-episode-steps", type=int, default=0, help="time limit per episode (0: the env's own)")
-    p.add_argument("--rate-factor", type=float, default=1.0, help="realtime: period = env dt x this")
-    p.add_argument("--watchdog-timeout", type=float, default=1.0, help="seconds without a valid action before the "
-                   "safe action is applied")
     g = p.add_argument_group("perturbations (sim-to-real)")
-    g.add_argument("--action-noise", type=float, default=0.0, help="sigma: a + clip(N(0, sigma), -0.5, 0.5)")
-    g.add_argument("--obs-noise", type=float, default=0.0, help="sigma: s + clip(N(0, sigma), -0.5, 0.5)")
-    g.add_argument("--obs-latency-steps", type=int, default=0, help="the policy sees the observation k steps old")
-    g.add_argument("--action-latency-steps", type=int, default=0, help="an action is applied k steps late")
-    g.add_argument("--drop-prob", type=float, default=0.0, help="probability that a loop message is lost")
-    g.add_argument("--period-jitter", type=float, default=0.0, help="realtime: std of the period, fraction of it")
-    for name in ("mass", "friction", "gear"):
-        g.add_argument(f"--{name}-scale", type=float, nargs=2, metavar=("LO", "HI"),
-                       help=f"per-episode {name} scale drawn uniformly from [LO, HI] at reset")
-    g.add_argument("--perturb-seed", type=int, help="seed of the perturbation streams (default: --seed)")
+    add_dataclass_args(g, BridgeConfig, only=PERTURBATIONS, **kw)
     p.add_argument("--bag", help="bag directory (default bags/<time>-<env>-<policy>/)")
     p.add_argument("--no-record", action="store_true", help="run without the recorder")
     p.add_argument("--timeout", type=float, default=900.0, help="seconds before the run counts as failed")
@@ -53,32 +67,26 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def perturbations_of(args: argparse.Namespace) -> dict:
-    out = {}
-    for k in ("action_noise", "obs_noise", "drop_prob", "period_jitter"):
-        v = getattr(args, k)
-        if v < 0:
-            raise CLIError(f"--{k.replace('_', '-')} must be >= 0, got {v}")
-        if v:
-            out[k] = float(v)
-    for k in ("obs_latency_steps", "action_latency_steps"):
-        v = getattr(args, k)
-        if v < 0:
-            raise CLIError(f"--{k.replace('_', '-')} must be >= 0, got {v}")
-        if v:
-            out[k] = int(v)
-    for k in ("mass_scale", "friction_scale", "gear_scale"):
-        v = getattr(args, k)
-        if v:
-            lo, hi = v
-            if not 0 < lo <= hi:
-                raise CLIError(f"--{k.replace('_', '-')} needs 0 < LO <= HI, got {lo} {hi}")
-            out[k] = [float(lo), float(hi)]
-    if args.perturb_seed is not None:
-        out["perturb_seed"] = int(args.perturb_seed)
-    if args.drop_prob > 1:
-        raise CLIError(f"--drop-prob must be in [0, 1], got {args.drop_prob}")
-    return out
+def bridge_of(args: argparse.Namespace):
+    """The bridge's settings: SIM_BRIDGE with the given flags; CLIError (naming the flags) if
+    sim_bridge.params refuses them. `problems` needs the env, so it is checked in `run`."""
+    from qmlp_ros.launcher import SIM_BRIDGE
+    from sim_bridge.params import BridgeConfig, config_from_values
+
+    try:
+        bridge = config_from_values(given_args(BridgeConfig, args), SIM_BRIDGE)
+    except ValueError as e:
+        raise CLIError(as_flags(str(e))) from None
+    if bridge.episodes < 1:
+        raise CLIError(f"--episodes must be >= 1, got {bridge.episodes}")
+    return bridge
+
+
+def as_flags(text: str) -> str:
+    """A sim_bridge.params message with the parameter names written as qmlp sim's flags."""
+    from sim_bridge.params import FIELDS
+
+    return re.sub(r"\b(" + "|".join(FIELDS) + r")\b", lambda m: "--" + m.group(1).replace("_", "-"), text)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -86,26 +94,27 @@ def run(args: argparse.Namespace) -> int:
     from policies.shipped import default_policy
     from qmlp_ros.launcher import SimConfig, default_bag_dir, run_sim
     from sim_bridge.envs import EnvError, env_info
+    from sim_bridge.params import EnvLimits, problems
 
-    if args.episodes < 1:
-        raise CLIError(f"--episodes must be >= 1, got {args.episodes}")
+    bridge = bridge_of(args)
     try:
         info = env_info(args.env)
         policy = args.policy or str(default_policy(args.env))
         pol = load_policy(policy, obs_dim=info.obs_dim, act_dim=info.act_dim, env_id=args.env)
     except (EnvError, FileNotFoundError, PolicyFileError) as e:
         raise CLIError(str(e)) from None
+    bad = problems(bridge, EnvLimits.of(info))
+    if bad:
+        raise CLIError(as_flags("; ".join(bad)))
     bag = None if args.no_record else (args.bag or default_bag_dir(args.env, policy))
     if bag and os.path.exists(bag) and os.listdir(bag):
         raise CLIError(f"bag directory {bag} exists and is not empty; choose another --bag")
-    cfg = SimConfig(env=args.env, policy=os.path.abspath(policy), episodes=args.episodes, mode=args.mode,
-                    seed=args.seed, bag=bag, rate_factor=args.rate_factor, watchdog_timeout=args.watchdog_timeout,
-                    perturbations=perturbations_of(args), timeout=args.timeout,
+    cfg = SimConfig(env=args.env, policy=os.path.abspath(policy), bridge=bridge, bag=bag, timeout=args.timeout,
                     max_episode_steps=args.max_episode_steps, keep_going=args.keep_going)
     if not args.json:
         print(f"qmlp sim: {args.env}, {pol.card.spec.kind} {pol.card.spec.algo} policy {policy} "
-              f"(sha256 {pol.sha256[:12]}), {args.episodes} episode{'s' if args.episodes != 1 else ''}, "
-              f"{args.mode}, seed {args.seed}", flush=True)
+              f"(sha256 {pol.sha256[:12]}), {bridge.episodes} episode{'s' if bridge.episodes != 1 else ''}, "
+              f"{bridge.mode}, seed {bridge.seed}", flush=True)
 
     def on_episode(e: dict) -> None:
         if not args.json:
