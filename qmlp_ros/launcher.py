@@ -8,7 +8,14 @@ with SIGINT (recorder last, so the bag holds everything) and prints the summary.
 Ctrl-C does the same early.
 
 A part that dies (policy node, recorder) is a failure: by default the launcher stops the
-rest at once (the recorder still finishes its bag) and the run is not ok. With
+rest at once (the recorder still finishes its bag) and the run is not ok. Every failure says
+why, in one line (`SimResult.failures`, and per part in `SimResult.reasons`): a part that
+exits with an error status is quoted from its log (`last_meaningful_line`: the message of the
+exception it ended with, or its own last error line); a recorder that stopped for the disk
+(exit 3: a refused write, exit 4: free space below `min_free_mb`) says so in its own words,
+taken from its status topic (`recorder: no space left on device writing DIR (N messages, up to
+sim time T s, recoverable with qmlp bag recover DIR)`). The logs go where a full bag disk
+cannot take them with them (qmlp_ros.bag.space.default_log_dir). With
 `keep_going` the death is reported as a fault and the bridge finishes its episodes (a dead
 policy node's place is taken by the bridge's watchdog, whose safe-action steps the bag
 marks with FLAG_WATCHDOG); the run is ok if the bridge completes them. A dead bridge always
@@ -23,6 +30,7 @@ import dataclasses
 import datetime as _dt
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -31,6 +39,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from qmlp_ros.bag.space import DEFAULT_MIN_FREE_MB, default_log_dir
 from sim_bridge.params import BridgeConfig, changed, config_from_values, perturbations
 from sim_bridge.ros_process import PARENT_PID_VAR, child_env, ensure_local_discovery
 
@@ -70,7 +79,11 @@ class SimConfig:
     timeout: float = 600.0
     """seconds before the run is declared failed"""
     log_dir: str | None = None
-    """where the parts' logs go (default: the bag dir, or a temp dir)"""
+    """where the parts' logs go (default: beside the bag, unless its file system may fill up, else a temp
+    dir; qmlp_ros.bag.space.default_log_dir)"""
+    min_free_mb: float = DEFAULT_MIN_FREE_MB
+    """the recorder stops cleanly (a finished bag, the run failed) below this much free space on the bag's
+    file system, MB; 0: only a full disk stops it"""
     policy_dir: str | None = None
     """the policy node's policy_dir: swaps may load only files inside it (None: any)"""
     keep_going: bool = False
@@ -89,11 +102,14 @@ class SimResult:
     logs: dict[str, str]
     faults: list[str] = field(default_factory=list)
     """parts that died while the run kept going (SimConfig.keep_going); empty otherwise"""
+    reasons: dict[str, str] = field(default_factory=dict)
+    """per part that exited with an error: why, in its own words (its log's last meaningful line, or the
+    recorder's status); parts killed by a signal have none"""
 
     def to_dict(self) -> dict:
         return {"ok": self.ok, "episodes": self.episodes, "steps_per_s": self.steps_per_s,
                 "policy_status": self.policy_status, "bridge_status": self.bridge_status, "bag": self.bag,
-                "failures": self.failures, "faults": self.faults, "logs": self.logs}
+                "failures": self.failures, "faults": self.faults, "reasons": self.reasons, "logs": self.logs}
 
 
 def default_bag_dir(env: str, policy: str, root: str = "bags") -> str:
@@ -127,7 +143,7 @@ def part_commands(cfg: SimConfig, meta: dict) -> dict[str, list[str]]:
     py = [sys.executable, "-m", "qmlp_ros"]
     out = {}
     if cfg.bag:
-        rec = py + ["record", "--out", cfg.bag]
+        rec = py + ["record", "--out", cfg.bag, "--min-free-mb", repr(float(cfg.min_free_mb))]
         for k, v in meta.items():
             rec += ["--meta", f"{k}={v}"]
         out["recorder"] = rec
@@ -165,6 +181,7 @@ class Monitor:
         self.events: list[dict] = []
         self.policy_status: dict = {}
         self.bridge_status: dict = {}
+        self.recorder_status: dict = {}
         self.on_episode_end = None
 
         def on_event(m):
@@ -179,6 +196,9 @@ class Monitor:
                                       lambda m: setattr(self, "policy_status", json.loads(m.data)), topics.qos("latched"))
         self.node.create_subscription(String, topics.BRIDGE_STATUS,
                                       lambda m: setattr(self, "bridge_status", json.loads(m.data)), topics.qos("latched"))
+        self.node.create_subscription(String, topics.RECORDER_STATUS,
+                                      lambda m: setattr(self, "recorder_status", json.loads(m.data)),
+                                      topics.qos("latched"))
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self._stop = threading.Event()
@@ -199,6 +219,37 @@ class Monitor:
         self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
+
+
+RECORDER_STOPPED = (3, 4)
+"""the recorder's exit statuses for a stop of its own (qmlp_ros.recorder.EXIT_STORAGE_ERROR, EXIT_LOW_SPACE;
+not imported from there: that module imports rclpy)"""
+_NOT_A_REASON = re.compile(r"^(\[(INFO|DEBUG)\]|Traceback \(most recent call last\):|During handling of the above"
+                           r"|The above exception was|\^+$|~[~^]*$)")
+_CLI_PREFIX = re.compile(r"^qmlp [\w-]+: (error: )?")
+
+
+def last_meaningful_line(log: str | Path, tail_bytes: int = 65536) -> str:
+    """Why a part stopped, from its log: the exception a traceback ends with (`OSError: [Errno 28] No
+    space left on device`), else the last line that is not noise (ROS INFO/DEBUG logging, traceback
+    frames, blank), without a `qmlp <command>: error: ` prefix. '' if there is none or the log cannot
+    be read."""
+    try:
+        with open(log, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - tail_bytes))
+            lines = f.read().decode(errors="replace").splitlines()
+    except OSError:
+        return ""
+    tb = max((i for i, ln in enumerate(lines) if ln.startswith("Traceback (most recent call last):")), default=None)
+    if tb is not None:  # the first unindented line after the frames of the last traceback
+        for ln in lines[tb + 1:]:
+            if ln.strip() and not ln[0].isspace():
+                return ln.strip()
+    for ln in reversed(lines):
+        if ln.strip() and not ln[0].isspace() and not _NOT_A_REASON.match(ln.strip()):
+            return _CLI_PREFIX.sub("", ln.strip())
+    return ""
 
 
 def exit_text(code: int | None) -> str:
@@ -250,13 +301,14 @@ class SimRun:
         self.cfg = cfg
         self.on_fault = on_fault
         self.meta = dict(meta or {}) | run_metadata(cfg)
-        self.log_dir = Path(cfg.log_dir or (Path(cfg.bag).parent / f".{Path(cfg.bag).name}-logs" if cfg.bag else
-                                            Path(os.environ.get("TMPDIR", "/tmp")) / f"qmlp-sim-{os.getpid()}"))
+        self.log_dir = Path(cfg.log_dir) if cfg.log_dir else default_log_dir(cfg.bag, cfg.min_free_mb)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, str] = {}
         self.argv = part_commands(cfg, self.meta)
         self.failures: list[str] = []
+        self.reasons: dict[str, str] = {}
+        """why each part that exited with an error stopped (exit_line)"""
         self.faults: list[str] = []
         """deaths of parts seen while keep_going let the run go on"""
         self._reported: set[str] = set()
@@ -354,7 +406,7 @@ class SimRun:
                 for name, p in self.procs.items():
                     if name in ("bridge", *self.killed, *self._reported) or p.poll() is None:
                         continue
-                    what = f"{name} exited early with {exit_text(p.returncode)} (log: {self.logs[name]})"
+                    what = self.exit_line(name, p.returncode)
                     self._reported.add(name)
                     if self.cfg.keep_going:
                         self.faults.append(what + ("; the bridge's watchdog applies the safe action"
@@ -395,18 +447,34 @@ class SimRun:
         finally:
             self.monitor.close()
 
+    def exit_line(self, name: str, code: int | None, early: bool = True) -> str:
+        """The one line that says a part stopped, and why (module docstring); notes the why in `reasons`."""
+        log = self.logs[name]
+        why = ""
+        if code is not None and code > 0:  # a death by signal leaves nothing in the log that explains it
+            st = self.monitor.recorder_status if name == "recorder" else {}
+            if st.get("exit_status") == code:  # the recorder's last status, sent before it exited
+                why = st.get("reason") or ""
+            why = why or last_meaningful_line(log)
+        if why:
+            self.reasons[name] = why
+        if name == "recorder" and code in RECORDER_STOPPED and why:
+            return f"recorder: {why}"
+        what = f"{name} exited {'early ' if early else ''}with {exit_text(code)}"
+        return f"{what}: {why} (log: {log})" if why else f"{what} (log: {log})"
+
     def result(self) -> SimResult:
         """The run's summary (after `stop`/`wait`)."""
         codes, failures, cfg = self._codes or {}, list(self.failures), self.cfg
         faults = list(self.faults)
         if not self._interrupted:
             if codes.get("bridge") not in (0, None):
-                failures.append(f"bridge exited with {exit_text(codes['bridge'])} (log: {self.logs['bridge']})")
+                failures.append(self.exit_line("bridge", codes["bridge"], early=False))
             for name in ("policy_node", "recorder"):
                 if name in codes and name not in self.killed and codes[name] not in (0, -signal.SIGINT):
                     if name in self._reported:
                         continue  # its early exit is already a failure or a fault
-                    what = f"{name} exited with {exit_text(codes[name])} (log: {self.logs[name]})"
+                    what = self.exit_line(name, codes[name], early=False)
                     (faults if cfg.keep_going else failures).append(what)
         st = self.monitor.bridge_status
         # the bridge's own clock: env steps over wall seconds since its first episode began
@@ -415,7 +483,7 @@ class SimRun:
         if not failures and len(episodes) < cfg.bridge.episodes:
             failures.append(f"{len(episodes)} of {cfg.bridge.episodes} episodes reported")
         return SimResult(not failures, episodes, sps, self.monitor.policy_status, self.monitor.bridge_status,
-                         cfg.bag, failures, dict(self.logs), faults)
+                         cfg.bag, failures, dict(self.logs), faults, dict(self.reasons))
 
 
 def run_sim(cfg: SimConfig, *, on_episode=None, on_fault=None, meta: dict | None = None) -> SimResult:

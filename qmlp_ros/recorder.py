@@ -75,15 +75,13 @@ from sim_bridge import topics as contract
 
 from .bag import qos_yaml, schema
 from .bag.metadata import BagMetadata
-from .bag.space import free_mb
+from .bag.space import DEFAULT_MIN_FREE_MB, free_mb
 from .bag.writer import BagWriter, StorageError
 
 DEFAULT_DEPTH = 10_000
 FLUSH_PERIOD_S = 0.5
 GRAPH_POLL_S = 1.0
 STATUS_PERIOD_S = 1.0
-DEFAULT_MIN_FREE_MB = 100.0
-"""below this much free space on the bag's file system the recorder stops cleanly (0: no check)"""
 EXIT_STORAGE_ERROR = 3
 """exit status: the file system refused a write (ENOSPC, EDQUOT, EFBIG, EIO); the bag is recoverable"""
 EXIT_LOW_SPACE = 4

@@ -22,6 +22,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+DEFAULT_MIN_FREE_MB = 100.0
+"""the recorder's and `qmlp sim`'s default min_free_mb: below this much free space on the bag's file
+system the recorder stops cleanly, with a finished bag (0: no check)"""
 MCAP_PER_MESSAGE = 31 + 16
 """bytes MCAP adds per message: record opcode and length (9), channel, sequence, two times (22); index entry (16)"""
 MB = 1e6

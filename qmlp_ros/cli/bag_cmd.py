@@ -113,6 +113,8 @@ def run_recover(args: argparse.Namespace) -> int:
         print(f"  {name}  {n}")
     for b in res.backup:
         print(f"damaged original kept as {b}")
+    if res.method == "in_place":
+        print("finished in place: no room for a copy on its disk (the cut-off tail dropped, no .damaged backup)")
     return 0
 
 

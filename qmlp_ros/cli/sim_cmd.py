@@ -6,6 +6,16 @@ ends the run at once, unless --keep-going: then it is reported (`FAULT: ...`, an
 "faults" with --json), the bridge finishes its episodes on its watchdog's safe action, and
 the exit status is 0 if it completes them.
 
+Disk space: before anything starts, less than --min-free-mb free on the bag's file system is
+an error, and a run whose bag may not fit above it (an upper bound from the topic rates) a
+warning. The recorder stops cleanly when free space falls below --min-free-mb (`FAILED:
+recorder: free space ... fell below min_free_mb ...; the bag is finished`) and, if the disk
+fills anyway, says so (`FAILED: recorder: no space left on device writing DIR (N messages, up
+to sim time T s, recoverable with qmlp bag recover DIR)`). Every failure line says why (the
+part's own last error line), and --json carries it under "reasons". The logs go beside the bag
+(`.<bag>-logs`) unless the run may fill that file system: then under the temp dir (--log-dir
+to choose).
+
 The bridge's settings are flags named after its parameters (`--watchdog-timeout` sets
 `watchdog_timeout`), made from sim_bridge.params.BridgeConfig and checked by its `problems`;
 their defaults are qmlp_ros.launcher.SIM_BRIDGE's, which differ from the bridge's own in
@@ -15,6 +25,7 @@ their defaults are qmlp_ros.launcher.SIM_BRIDGE's, which differ from the bridge'
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import re
 import sys
@@ -42,6 +53,8 @@ def _bridge_flag_notes() -> dict[str, str]:
 
 
 def register(sub) -> None:
+    from qmlp_ros.bag.space import DEFAULT_MIN_FREE_MB
+
     p = sub.add_parser("sim", help="closed-loop run: bridge + policy node + recorder", description=__doc__,
                        formatter_class=DefaultsHelpFormatter)
     from qmlp_ros.launcher import SIM_BRIDGE
@@ -58,6 +71,11 @@ def register(sub) -> None:
     add_dataclass_args(g, BridgeConfig, only=PERTURBATIONS, **kw)
     p.add_argument("--bag", help="bag directory (default bags/<time>-<env>-<policy>/)")
     p.add_argument("--no-record", action="store_true", help="run without the recorder")
+    p.add_argument("--min-free-mb", type=float, default=DEFAULT_MIN_FREE_MB,
+                   help="the recorder stops cleanly (the bag finished, the run failed) when the bag's file system has "
+                        "less free space than this, MB; checked before the start too; 0: only a full disk stops it")
+    p.add_argument("--log-dir", help="where the parts' logs go (default: beside the bag as .<bag>-logs, unless the run "
+                                     "may fill that file system: then under the temp dir; without a bag, the temp dir)")
     p.add_argument("--timeout", type=float, default=900.0, help="seconds before the run counts as failed")
     p.add_argument("--json", action="store_true", help="print the result as JSON (per-episode returns and lengths)")
     p.add_argument("--keep-going", action="store_true",
@@ -111,6 +129,8 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"bag directory {bag} exists and is not empty; choose another --bag")
     cfg = SimConfig(env=args.env, policy=os.path.abspath(policy), bridge=bridge, bag=bag, timeout=args.timeout,
                     max_episode_steps=args.max_episode_steps, keep_going=args.keep_going)
+    steps = args.max_episode_steps or info.max_episode_steps or 1000
+    cfg = dataclasses.replace(cfg, **bag_space(args, bag, bridge.episodes, steps))
     if not args.json:
         print(f"qmlp sim: {args.env}, {pol.card.spec.kind} {pol.card.spec.algo} policy {policy} "
               f"(sha256 {pol.sha256[:12]}), {bridge.episodes} episode{'s' if bridge.episodes != 1 else ''}, "
@@ -130,6 +150,25 @@ def run(args: argparse.Namespace) -> int:
     else:
         _summary(res)
     return 0 if res.ok else 1
+
+
+def bag_space(args: argparse.Namespace, bag: str | None, episodes: int, steps_per_episode: int) -> dict:
+    """SimConfig's min_free_mb and log_dir from --min-free-mb and --log-dir, after the free-space check
+    (qmlp_ros.bag.space): CLIError below --min-free-mb, a warning on stderr when the bag may not fit."""
+    from qmlp_ros.bag.space import check_space, default_log_dir
+
+    if not args.min_free_mb >= 0:
+        raise CLIError(f"--min-free-mb must be >= 0, got {args.min_free_mb}")
+    need = args.min_free_mb
+    if bag:
+        try:
+            space = check_space(bag, args.env, episodes, steps_per_episode, args.min_free_mb)
+        except ValueError as e:
+            raise CLIError(str(e)) from None
+        if not space.fits:
+            print(space.warning(bag), file=sys.stderr, flush=True)
+        need += space.expected_mb
+    return {"min_free_mb": float(args.min_free_mb), "log_dir": args.log_dir or str(default_log_dir(bag, need))}
 
 
 def _summary(res) -> None:
@@ -153,3 +192,5 @@ def _summary(res) -> None:
         print(f"FAULT: {f}", file=sys.stderr)  # once more in the summary: it may have scrolled away
     for f in res.failures:
         print(f"FAILED: {f}", file=sys.stderr)
+    if res.failures and res.logs:
+        print(f"logs: {os.path.dirname(next(iter(res.logs.values())))}", file=sys.stderr)
