@@ -14,6 +14,7 @@ Usage:
 | /qmlp/observation    | sensor_msgs/JointState   | loop    | every step and reset      | position = the env's observation (after noise, latency); header.stamp = its id |
 | /qmlp/action (sub)   | sensor_msgs/JointState   | loop    | one per observation       | effort = action; header.stamp = stamp of the observation it answers |
 | /qmlp/step           | sensor_msgs/JointState   | loop    | every step                | name = STEP_FIELDS, position = their values, effort = applied action |
+| /qmlp/sim_state      | sensor_msgs/JointState   | loop    | every step and reset      | MuJoCo envs: name = time, qpos/.., qvel/.., act/..; position = the full state (sim_bridge/sim_state.py) |
 | /qmlp/episode        | std_msgs/String          | events  | episode start and end     | JSON, below |
 | /qmlp/perturbations  | std_msgs/String          | latched | start and every change    | JSON: all perturbation settings and this episode's dynamics draw |
 | /qmlp/bridge_status  | std_msgs/String          | latched | 1 Hz, on pause, at exit   | JSON counters, below |
@@ -139,6 +140,7 @@ from .envs import EnvError
 from .joints import joint_reader
 from .params import FIELDS, START_PARAMS, BridgeConfig, EnvLimits, config_from_values, effective_latency, problems
 from .ros_process import Pump, RosArgsError, run_node
+from .sim_state import mujoco_state_reader
 from .stepper import NO_STAMP, Decision, Kind, Stepper, Verdict
 
 NODE_NAME = "sim_bridge"
@@ -210,6 +212,7 @@ class BridgeNode(Node):
         self.pub_joints = self.create_publisher(JointState, T.JOINT_STATES, T.qos("loop"))
         self.pub_obs = self.create_publisher(JointState, T.OBSERVATION, T.qos("loop"))
         self.pub_step = self.create_publisher(JointState, T.STEP, T.qos("loop"))
+        self.pub_state = self.create_publisher(JointState, T.SIM_STATE, T.qos("loop"))
         self.pub_episode = self.create_publisher(String, T.EPISODE, T.qos("events"))
         self.pub_perturb = self.create_publisher(String, T.PERTURBATIONS, T.qos("latched"))
         self.pub_status = self.create_publisher(String, T.BRIDGE_STATUS, T.qos("latched"))
@@ -225,6 +228,8 @@ class BridgeNode(Node):
         self.msg_step = JointState(name=list(T.STEP_FIELDS))
         self.msg_joints = JointState(name=list(self.joints.names))
         self.msg_clock = Clock()
+        self.state_reader = mujoco_state_reader(self.core.env)  # None for a Box2D env: no /qmlp/sim_state
+        self.msg_state = JointState(name=self.state_reader.names if self.state_reader else [])
 
         # --- run state (the stepping state is the stepper's) ----------------------------------
         self.t_ns = 0  # sim time of the latest message
@@ -370,7 +375,8 @@ class BridgeNode(Node):
             ready = self.pub_obs.get_subscription_count() and self.sub_action.get_publisher_count()
             if ready and self.cfg.wait_for_recorder:
                 ready = self.pub_obs.get_subscription_count() >= 2 and all(
-                    p.get_subscription_count() for p in (self.pub_clock, self.pub_joints, self.pub_step))
+                    p.get_subscription_count() for p in (self.pub_clock, self.pub_joints, self.pub_step)
+                    + ((self.pub_state,) if self.state_reader else ()))
             if ready and self.cfg.wait_for_event_subscribers:
                 ready = self.pub_episode.get_subscription_count() >= self.cfg.wait_for_event_subscribers
             if ready:
@@ -481,6 +487,11 @@ class BridgeNode(Node):
         self.pub_joints.publish(m)
         _stamp(self.msg_clock.clock, ns)
         self.pub_clock.publish(self.msg_clock)
+        if self.state_reader is not None:
+            m = self.msg_state
+            _stamp(m.header.stamp, ns)
+            m.position = self.state_reader.read()
+            self.pub_state.publish(m)
 
     # --- episodes --------------------------------------------------------------------------------
     def _next_seed(self) -> int:

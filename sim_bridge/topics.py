@@ -13,6 +13,9 @@ Stamp convention (how a recording tells which observation each action answers, a
   after the step (= the stamp of the next observation), its `effort` the action MuJoCo
   received, and its named values (STEP_FIELDS) the reward, termination, truncation, the
   episode and step index, the stamp of the observation whose action was applied, and flags.
+- `/qmlp/sim_state` (MuJoCo envs) carries the simulator's full state after each step and
+  each reset, with the same stamp as that step's (or reset's) other messages: a bag can be
+  replayed exactly (`qmlp bag render`); its layout is sim_bridge/sim_state.py's.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ JOINT_STATES = "/joint_states"
 OBSERVATION = "/qmlp/observation"
 ACTION = "/qmlp/action"
 STEP = "/qmlp/step"
+SIM_STATE = "/qmlp/sim_state"
 EPISODE = "/qmlp/episode"
 PERTURBATIONS = "/qmlp/perturbations"
 BRIDGE_STATUS = "/qmlp/bridge_status"
@@ -86,6 +90,9 @@ TOPICS = (
               "effort = the action vector, the env's action units", "policy node"),
     TopicSpec(STEP, "sensor_msgs/msg/JointState", "loop", "every env step",
               "position = STEP_FIELDS values; effort = applied action", "bridge"),
+    TopicSpec(SIM_STATE, "sensor_msgs/msg/JointState", "loop", "every env step and reset (MuJoCo envs)",
+              "name = time, qpos/..., qvel/..., act/...; position = MjData time, qpos, qvel, act "
+              "(sim_bridge/sim_state.py)", "bridge"),
     TopicSpec(EPISODE, "std_msgs/msg/String", "events", "per episode start and end", "JSON", "bridge"),
     TopicSpec(PERTURBATIONS, "std_msgs/msg/String", "latched", "at start and on every change", "JSON", "bridge"),
     TopicSpec(BRIDGE_STATUS, "std_msgs/msg/String", "latched", "1 Hz, on pause and at exit", "JSON counters", "bridge"),

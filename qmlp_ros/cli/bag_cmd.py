@@ -4,6 +4,7 @@
   qmlp bag recover BAG         rebuild a bag whose recorder was killed (SIGKILL, power loss)
   qmlp bag analyze BAG         returns, latencies, jitter, flags and swaps of a loop run
   qmlp bag compare A B         two runs side by side
+  qmlp bag render BAG --out V  a video (.mp4, .gif) or a frame (.png) of the run, replayed from the bag
 
 BAG is a bag directory (metadata.yaml + .mcap or .db3 files: rosbag2's mcap or sqlite3 storage)
 or a single .mcap or .db3 file. `recover` rebuilds MCAP files only.
@@ -12,8 +13,10 @@ or a single .mcap or .db3 file. `recover` rebuilds MCAP files only.
 from __future__ import annotations
 
 import argparse
+import sys
 
 from .common import print_json
+from .dataclass_args import DefaultsHelpFormatter
 from .errors import CLIError
 
 
@@ -44,6 +47,30 @@ def register(sub) -> None:
     c.add_argument("b", help="second bag")
     c.add_argument("--json", action="store_true", help="print a JSON object")
     c.set_defaults(func=run_compare)
+
+    v = bsub.add_parser("render", help="a video (.mp4, .gif) or one frame (.png) of the run, replayed from the bag",
+                        description=RENDER_DOC, formatter_class=DefaultsHelpFormatter)
+    v.add_argument("bag", help="bag directory, .mcap or .db3 file")
+    v.add_argument("--out", required=True, help="output file: .mp4 (H.264), .gif, or .png (one frame: --episode, --at)")
+    v.add_argument("--speed", type=float, default=1.0, help="playback speed; 1 = the env's real time (1 / dt)")
+    v.add_argument("--stride", type=int, default=1, help="render every N-th recorded state (the frame rate is "
+                   "divided by N, so the video keeps --speed)")
+    v.add_argument("--episode", type=int, help="only this episode (index as in /qmlp/step, from 0); default all")
+    v.add_argument("--at", type=int, metavar="STEP", help="only the frame of this step of each chosen episode "
+                   "(0 = right after the reset)")
+    v.add_argument("--width", type=int, default=480, help="pixels")
+    v.add_argument("--height", type=int, default=320, help="pixels")
+    v.add_argument("--camera", default="track", help="MuJoCo camera: a name or id of the model's, or free "
+                   "(Gymnasium's default free camera); track follows the body")
+    v.add_argument("--env", help="env id (default: the bag's run metadata)")
+    v.add_argument("--source", choices=("auto", "state", "actions"), default="auto",
+                   help="state: set each recorded /qmlp/sim_state; actions: replay the recorded actions from each "
+                        "episode's seed (Box2D, or bags without sim_state); auto: state where the bag has it")
+    v.add_argument("--fast", action="store_true", help="no shadows and no floor reflection: many times faster in "
+                   "software rendering (EGL/OSMesa on a CPU), otherwise the same picture")
+    v.add_argument("--no-overlay", action="store_true", help="no text (step, episode, return, flags) on the frames")
+    v.add_argument("--json", action="store_true", help="print a JSON object")
+    v.set_defaults(func=run_render)
 
     p.set_defaults(func=lambda args: p.print_help() or 2)
 
@@ -155,4 +182,45 @@ def run_compare(args: argparse.Namespace) -> int:
         print_json(c)
     else:
         print(render_compare(c))
+    return 0
+
+
+RENDER_DOC = """Replay a recorded run and write it as a video (MP4 or GIF) or one frame (PNG).
+
+The env is rebuilt from the bag's run metadata. MuJoCo envs: each recorded /qmlp/sim_state
+(the simulator's full state after every reset and step) is set into the model and rendered
+offscreen by the env's own rgb_array path; Box2D envs (BipedalWalker), and bags without
+/qmlp/sim_state: each episode is reset with its recorded seed and stepped with the recorded
+actions, each reward checked against the bag's. Each episode's dynamics draw is applied to the
+model. The overlay shows the step, episode, return so far and the step's flags (LATE,
+WATCHDOG, CLIPPED, DROPPED). Frame rate: 1 / dt x --speed / --stride.
+
+Headless: MuJoCo renders through MUJOCO_GL, else EGL, else OSMesa (the error says what to
+install if neither works); the video is encoded by the ffmpeg of the imageio-ffmpeg wheel.
+In software rendering a frame's time is mostly the shadow map and the floor's reflection:
+--fast turns both off (about 15x faster, the same bodies, floor and camera)."""
+
+
+def run_render(args: argparse.Namespace) -> int:
+    from qmlp_ros.bag.reader import BagError
+    from qmlp_ros.bag.render import render_bag
+
+    try:
+        res = render_bag(args.bag, args.out, speed=args.speed, stride=args.stride, episode=args.episode, at=args.at,
+                         width=args.width, height=args.height, camera=args.camera, env=args.env, source=args.source,
+                         overlay_text=not args.no_overlay, fast=args.fast)
+    except BagError as e:
+        raise CLIError(str(e)) from None
+    if args.json:
+        print_json(res.to_dict())
+        return 0
+    what = "1 frame" if res.out.suffix.lower() == ".png" else \
+        f"{res.frames} frames at {res.fps:.3g} frames/s ({res.frames / res.fps:.2f} s)"
+    print(f"{res.out}: {what} of {res.env}, {res.width}x{res.height}, camera {res.camera}, replayed from "
+          f"{'the recorded states' if res.source == 'state' else 'the recorded actions'} ({res.gl})")
+    print(f"took {res.total_s:.1f} s ({res.frames_per_s:.1f} frames/s; rendering {res.render_s:.1f} s)")
+    if res.diverged:
+        ep, step, rec_r, rep_r = res.diverged
+        print(f"WARNING: the replay diverged at episode {ep} step {step} (recorded reward {rec_r:.6g}, replayed "
+              f"{rep_r:.6g}): frames after it are not the recorded run's", file=sys.stderr)
     return 0
