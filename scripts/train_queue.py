@@ -1,7 +1,8 @@
 """Run a queue of long `qmlp train` jobs in the background: N at a time, low priority, resumable.
 
     python scripts/train_queue.py run QUEUE --state DIR [--jobs 2] [--nice 19] [--qmlp ./qmlp]
-    python scripts/train_queue.py pause  --state DIR     # SIGSTOP every running job (benchmarks)
+    python scripts/train_queue.py pause  --state DIR     # SIGSTOP every running job (benchmarks), also
+                                                         # those of queues whose state dirs sit beside DIR
     python scripts/train_queue.py resume --state DIR     # SIGCONT them
     python scripts/train_queue.py status --state DIR
 
@@ -104,8 +105,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def signal_jobs(args: argparse.Namespace, sig: signal.Signals) -> int:
-    pids_file = Path(args.state) / "pids.json"
-    pids = json.loads(pids_file.read_text()) if pids_file.exists() else {}
+    """SIGSTOP/SIGCONT the jobs of DIR's queue and of every queue whose state directory sits beside it."""
+    state = Path(args.state)
+    pids = {}
+    for pids_file in [state / "pids.json"] + sorted(set(state.parent.glob("*/pids.json")) - {state / "pids.json"}):
+        if pids_file.exists():
+            pids.update(json.loads(pids_file.read_text()))
     for name, pid in pids.items():
         try:
             os.killpg(pid, sig)
