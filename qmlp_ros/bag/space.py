@@ -9,9 +9,11 @@ every per-step topic (rate "every env step ..." or "one per observation") once p
 but for /qmlp/step, once per reset, for episodes x (time limit + 1) steps; each message at its
 CDR size for this env (stand-in messages of the env's dimensions and joint names, serialized as
 the bridge and the policy node publish them) plus MCAP's per-message cost (a 31-byte record
-header and a 16-byte message index entry). A per-step topic this module does not know is counted
+header and a 16-byte message index entry), and OVERHEAD on top for what is not per step (chunk
+records, the 1 Hz status topics, metadata). A per-step topic this module does not know is counted
 at the size of an observation with names. Episodes that end early make the bag smaller.
-Measured against real bags (HalfCheetah-v5): within a few percent.
+Measured (HalfCheetah-v5, six per-step topics): a real bag 1,689 bytes per step, the estimate
+1,642 without OVERHEAD, 1,724 with it.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ DEFAULT_MIN_FREE_MB = 100.0
 system the recorder stops cleanly, with a finished bag (0: no check)"""
 MCAP_PER_MESSAGE = 31 + 16
 """bytes MCAP adds per message: record opcode and length (9), channel, sequence, two times (22); index entry (16)"""
+OVERHEAD = 1.05
+"""factor for chunk records, status topics and metadata beyond the per-step messages"""
 MB = 1e6
 LOG_ROOM_MB = 10.0
 """free space the parts' logs are given beside the bag, beyond the bag and min_free_mb"""
@@ -92,7 +96,7 @@ def expected_bag_mb(env_id: str, episodes: int, steps_per_episode: int) -> float
     sizes = bytes_per_step(env_id)
     per_step = sum(sizes.values())
     per_reset = per_step - sizes.get(T.STEP, 0)
-    return episodes * (steps_per_episode * per_step + per_reset) / MB
+    return OVERHEAD * episodes * (steps_per_episode * per_step + per_reset) / MB
 
 
 @dataclass(frozen=True)
