@@ -4,6 +4,7 @@ BipedalWalker from its recorded actions). Small frames and short episodes keep i
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -171,6 +172,26 @@ def test_png_is_one_frame_and_choices_are_checked(cheetah_bag, tmp_path):
     with pytest.raises(RenderError, match="cameras are track"):
         render_bag(cheetah_bag, tmp_path / "c.mp4", width=W, height=H, camera="nope")
     assert not (tmp_path / "c.mp4").exists()
+
+
+def test_floor_edge_is_reported_and_can_be_drawn_further(cheetah_bag):
+    rec = read_recording(cheetah_bag)
+    start, far = rec.frames[0], dataclasses.replace(rec.frames[1], state=rec.frames[1].state.copy())
+    far.state[1] = 50.0  # qpos/rootx: past the 40 m that Gymnasium's HalfCheetah floor is drawn
+    with Replayer(rec, W, H) as rp:
+        assert [half for _, half in rp.floors] == [40.0]
+        rp.advance(start)
+        assert rp.off_floor is None
+        rp.advance(far)
+        assert rp.off_floor == (far.episode, far.step)
+        edge = rp.image()
+    with Replayer(rec, W, H, floor=1000.0) as rp:
+        assert [half for _, half in rp.floors] == [1000.0]
+        rp.advance(start)
+        rp.advance(far)
+        assert rp.off_floor is None
+        extended = rp.image()
+    assert np.abs(edge[H // 2:].astype(int) - extended[H // 2:]).mean() > 10  # the floor under the robot now
 
 
 def test_overlay_shows_the_flags_of_the_step():

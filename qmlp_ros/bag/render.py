@@ -22,6 +22,12 @@ frames, as the bridge did (sim_bridge.perturb.MujocoDynamics). For a state repla
 nothing that is drawn (masses, frictions and gears move no geometry and change no colour: the
 positions come from the recorded state); an action replay needs it to reproduce the run.
 
+The floor: a MuJoCo plane is infinite to the physics but drawn only `size` metres each way
+(Gymnasium's HalfCheetah, Walker2d, Hopper: 40 m, which a trained HalfCheetah passes after
+about 6 s); past it the robot runs over the grey background. The render says where that first
+happens; `floor` (--floor M) draws every finite plane M metres each way, its checker squares
+the same size (the frames then differ slightly from the live env's, lit over a larger plane).
+
 ## The picture
 Rendered by the env's own `rgb_array` path (Gymnasium's MujocoRenderer, or Box2D's pygame
 surface, resized to --width x --height), so a replayed frame is the frame the live env renders
@@ -280,7 +286,7 @@ class Replayer:
     """The bag's env, rebuilt with an rgb_array renderer, driven through the recorded frames."""
 
     def __init__(self, rec: Recording, width: int = 480, height: int = 320, camera: str | None = "track",
-                 fast: bool = False) -> None:
+                 fast: bool = False, floor: float = 0.0) -> None:
         from sim_bridge.envs import EnvError, make_env
         from sim_bridge.perturb import MujocoDynamics, mujoco_model
 
@@ -313,6 +319,9 @@ class Replayer:
         if fast and model is not None:  # before the first frame makes the render context
             model.vis.quality.shadowsize = 0  # no shadow map: most of a software-rendered frame's time
             model.mat_reflectance[:] = 0.0  # no mirrored floor: a second pass of the scene
+        self.floors = self._floors(model, floor) if model is not None else []
+        self.off_floor: tuple[int, int] | None = None
+        """(episode, step) of the first frame where a body is past the drawn floor's edge"""
         self.episode: int | None = None
         self.diverged: tuple[int, int, float, float] | None = None
         """action replay: (episode, step, recorded reward, replayed reward) of the first difference"""
@@ -340,6 +349,38 @@ class Replayer:
                               f"(a name or an id), or free")
         self.camera = camera
         return {"camera_name": camera}
+
+    @staticmethod
+    def _floors(model, floor: float) -> list[tuple[int, float]]:
+        """(geom id, drawn half-extent) of each finite plane; with `floor` > 0, each is drawn that far
+        (its texture repeated as often per metre as before, so the squares keep their size)."""
+        import mujoco
+
+        out = []
+        for g in range(model.ngeom):
+            if int(model.geom_type[g]) != mujoco.mjtGeom.mjGEOM_PLANE or model.geom_size[g, 0] <= 0:
+                continue  # size 0: MuJoCo draws the plane without end
+            half = float(min(model.geom_size[g, 0], model.geom_size[g, 1]))
+            if floor > half:
+                k = floor / half
+                model.geom_size[g, :2] *= k
+                mat = int(model.geom_matid[g])
+                if mat >= 0 and not model.mat_texuniform[mat]:
+                    model.mat_texrepeat[mat] *= k
+                half = floor
+            out.append((g, half))
+        return out
+
+    def _check_floor(self, f: Frame) -> None:
+        if self.off_floor is not None or not self.floors:
+            return
+        d = self.data
+        assert d is not None  # floors are found in MuJoCo models only
+        bodies = d.xpos[1:, :2]  # body 0 is the world
+        for g, half in self.floors:
+            if np.abs(bodies - d.geom_xpos[g, :2]).max() > half:
+                self.off_floor = (f.episode, f.step)
+                return
 
     def __enter__(self) -> Replayer:
         return self
@@ -383,6 +424,8 @@ class Replayer:
                 import mujoco
 
                 mujoco.mj_forward(self.model, self.data)
+        if self.model is not None:
+            self._check_floor(f)
 
     def image(self) -> np.ndarray:
         """The current state rendered: (height, width, 3) uint8."""
@@ -511,6 +554,8 @@ class RenderResult:
     render_s: float
     total_s: float
     diverged: tuple[int, int, float, float] | None
+    off_floor: tuple[int, int] | None = None
+    """(episode, step) where the robot first left the drawn floor (see --floor)"""
 
     @property
     def frames_per_s(self) -> float:
@@ -522,6 +567,8 @@ class RenderResult:
         d["out"] = str(self.out)
         d["duration_s"] = self.frames / self.fps if self.fps else 0.0
         d["frames_per_s"] = self.frames_per_s
+        d["off_floor"] = None if self.off_floor is None else dict(zip(("episode", "step"), self.off_floor,
+                                                                         strict=True))
         d["diverged"] = (None if self.diverged is None else
                          dict(zip(("episode", "step", "recorded_reward", "replayed_reward"), self.diverged,
                                   strict=True)))
@@ -531,7 +578,7 @@ class RenderResult:
 def render_bag(bag: Path | str, out: Path | str, *, speed: float = 1.0, stride: int = 1, episode: int | None = None,
                at: int | None = None, width: int = 480, height: int = 320, camera: str | None = "track",
                env: str | None = None, source: str = "auto", overlay_text: bool = True, fast: bool = False,
-               progress: bool | None = None) -> RenderResult:
+               floor: float = 0.0, progress: bool | None = None) -> RenderResult:
     """Render a bag to `out` (.mp4, .gif, or .png for one frame); `progress` None: a bar when stderr is a terminal."""
     from tqdm import tqdm
 
@@ -545,7 +592,9 @@ def render_bag(bag: Path | str, out: Path | str, *, speed: float = 1.0, stride: 
     chosen = select(rec.frames, episode, at, stride)
     if out.suffix.lower() == ".png" and len(chosen) != 1:
         raise RenderError(f"a .png holds one frame and {len(chosen)} are chosen: pick one with --episode K --at STEP")
-    with Replayer(rec, width, height, camera, fast) as rp:
+    if not (floor >= 0 and math.isfinite(floor)):
+        raise RenderError(f"--floor must be >= 0 metres, got {floor}")
+    with Replayer(rec, width, height, camera, fast, floor) as rp:
         fps = speed / (rp.dt * stride)
         is_png = out.suffix.lower() == ".png"
         if not is_png:
@@ -575,4 +624,4 @@ def render_bag(bag: Path | str, out: Path | str, *, speed: float = 1.0, stride: 
             if not ok:
                 out.unlink(missing_ok=True)  # no half-written video left behind
         return RenderResult(out, rec.env, rec.source, len(chosen), fps, width, height, rp.camera, rp.backend,
-                            rp.render_s, time.perf_counter() - t0, rp.diverged)
+                            rp.render_s, time.perf_counter() - t0, rp.diverged, rp.off_floor)

@@ -66,6 +66,8 @@ def register(sub) -> None:
     v.add_argument("--source", choices=("auto", "state", "actions"), default="auto",
                    help="state: set each recorded /qmlp/sim_state; actions: replay the recorded actions from each "
                         "episode's seed (Box2D, or bags without sim_state); auto: state where the bag has it")
+    v.add_argument("--floor", type=float, default=0.0, metavar="M", help="draw the floor M metres each way (0: the "
+                   "model's own; Gymnasium's is 40 m, which a trained HalfCheetah passes in about 6 s)")
     v.add_argument("--fast", action="store_true", help="no shadows and no floor reflection: many times faster in "
                    "software rendering (EGL/OSMesa on a CPU), otherwise the same picture")
     v.add_argument("--no-overlay", action="store_true", help="no text (step, episode, return, flags) on the frames")
@@ -208,7 +210,7 @@ def run_render(args: argparse.Namespace) -> int:
     try:
         res = render_bag(args.bag, args.out, speed=args.speed, stride=args.stride, episode=args.episode, at=args.at,
                          width=args.width, height=args.height, camera=args.camera, env=args.env, source=args.source,
-                         overlay_text=not args.no_overlay, fast=args.fast)
+                         overlay_text=not args.no_overlay, fast=args.fast, floor=args.floor)
     except BagError as e:
         raise CLIError(str(e)) from None
     if args.json:
@@ -219,6 +221,10 @@ def run_render(args: argparse.Namespace) -> int:
     print(f"{res.out}: {what} of {res.env}, {res.width}x{res.height}, camera {res.camera}, replayed from "
           f"{'the recorded states' if res.source == 'state' else 'the recorded actions'} ({res.gl})")
     print(f"took {res.total_s:.1f} s ({res.frames_per_s:.1f} frames/s; rendering {res.render_s:.1f} s)")
+    if res.off_floor:
+        ep, step = res.off_floor
+        print(f"note: from episode {ep} step {step} the robot is past the drawn floor's edge (the physics floor goes "
+              f"on); --floor 1000 draws it 1000 m each way")
     if res.diverged:
         ep, step, rec_r, rep_r = res.diverged
         print(f"WARNING: the replay diverged at episode {ep} step {step} (recorded reward {rec_r:.6g}, replayed "
