@@ -1,5 +1,10 @@
 """The policy node: answers each observation with an action, and swaps policies at runtime.
 
+This docstring is the manual of `interface qmlp` (the default: the sim loop's own topics).
+With `interface robot` the same process runs `qmlp_ros.robot_node.RobotPolicyNode` instead:
+standard robot topics (/joint_states, /odom in; /effort_controller/commands out), a lifecycle
+node; its docstring is that mode's manual. `main()` picks the class from `interface`.
+
 Topics
 | topic | type | QoS | direction | rate |
 |---|---|---|---|---|
@@ -7,6 +12,7 @@ Topics
 | /qmlp/action | sensor_msgs/JointState | loop | out | one per valid observation |
 | /qmlp/active_policy | std_msgs/String (JSON) | latched (transient local) | out | at start and every swap |
 | /qmlp/policy_status | std_msgs/String (JSON) | latched | out | 1 Hz and at exit |
+| /diagnostics | diagnostic_msgs/DiagnosticArray | diagnostics (reliable, keep last 10) | out | 1 Hz (qmlp_ros.diagnostics) |
 
 An action's header.stamp is the stamp of the observation it answers; its `effort` is the
 action (the env's units), `name` is empty. See sim_bridge/topics.py for the convention.
@@ -14,6 +20,7 @@ action (the env's units), `name` is empty. See sim_bridge/topics.py for the conv
 Parameters
 | name | type | default | meaning |
 |---|---|---|---|
+| interface | string, read-only | qmlp | `qmlp` (this node) or `robot` (qmlp_ros.robot_node) |
 | policy | string | (required) | path of the policy file; set it at runtime to swap |
 | policy_dir | string, read-only | "" | if set, only files inside it (links resolved) may be loaded |
 | env | string, read-only | "" | env id to check dims against (default: the first policy's dims) |
@@ -59,6 +66,7 @@ import threading
 import time
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.callback_groups import CallbackGroup
 from rclpy.duration import Duration
@@ -69,6 +77,7 @@ from std_msgs.msg import String
 from sim_bridge import topics
 from sim_bridge.ros_process import Pump, run_node
 
+from .diagnostics import Report, Reporter
 from .policy_swap import Candidate, SwapRejected, validate
 
 LATENCY_WINDOW = 4096
@@ -89,25 +98,41 @@ class ControlPath(CallbackGroup):
         pass
 
 
+def declare_shared_parameters(node: Node) -> None:
+    """The parameters both interfaces have (qmlp: PolicyNode; robot: robot_node.RobotPolicyNode)."""
+    node.declare_parameter("interface", "qmlp", ParameterDescriptor(
+        type=ParameterType.PARAMETER_STRING, read_only=True, description="qmlp or robot: which topics (fixed at start)"))
+    node.declare_parameter("policy", "", ParameterDescriptor(
+        type=ParameterType.PARAMETER_STRING, description="policy file; set at runtime to swap"))
+    node.declare_parameter("policy_dir", "", ParameterDescriptor(
+        type=ParameterType.PARAMETER_STRING, read_only=True,
+        description="only files inside this directory may be loaded (empty: any)"))
+    node.declare_parameter("log_throttle_s", 1.0, ParameterDescriptor(
+        type=ParameterType.PARAMETER_DOUBLE, description="seconds between repeated bad-input log lines"))
+    node.declare_parameter("backend", "numpy", ParameterDescriptor(
+        type=ParameterType.PARAMETER_STRING, read_only=True,
+        description="numpy or onnxruntime: what computes the action (fixed at start)"))
+
+
+def diagnostic_array(node: Node, report: Report) -> DiagnosticArray:
+    """A diagnostics.Report as the /diagnostics message, stamped with the node's clock."""
+    st = DiagnosticStatus(level=bytes([report.level]), name=report.name, message=report.message,
+                          hardware_id=report.hardware_id, values=[KeyValue(key=k, value=v) for k, v in report.values])
+    msg = DiagnosticArray(status=[st])
+    msg.header.stamp = node.get_clock().now().to_msg()
+    return msg
+
+
 class PolicyNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("policy_node", **kwargs)
         # --- parameters ---------------------------------------------------------------
-        self.declare_parameter("policy", "", ParameterDescriptor(
-            type=ParameterType.PARAMETER_STRING, description="policy file; set at runtime to swap"))
-        self.declare_parameter("policy_dir", "", ParameterDescriptor(
-            type=ParameterType.PARAMETER_STRING, read_only=True,
-            description="only files inside this directory may be loaded (empty: any)"))
+        declare_shared_parameters(self)
         self.declare_parameter("env", "", ParameterDescriptor(
             type=ParameterType.PARAMETER_STRING, read_only=True, description="env id whose dims policies must fit"))
-        self.declare_parameter("log_throttle_s", 1.0, ParameterDescriptor(
-            type=ParameterType.PARAMETER_DOUBLE, description="seconds between repeated bad-input log lines"))
         self.declare_parameter("wait_for_action_subscribers", 0, ParameterDescriptor(
             type=ParameterType.PARAMETER_INTEGER, read_only=True,
             description="at start, subscribe to the observations only once /qmlp/action has this many subscribers"))
-        self.declare_parameter("backend", "numpy", ParameterDescriptor(
-            type=ParameterType.PARAMETER_STRING, read_only=True,
-            description="numpy or onnxruntime: what computes the action (fixed at start)"))
         self.wait_for_action_subscribers = int(self.get_parameter("wait_for_action_subscribers").value)
         self.backend = self.get_parameter("backend").value
         self.policy_dir = self.get_parameter("policy_dir").value or None
@@ -136,6 +161,9 @@ class PolicyNode(Node):
         self.action_pub = self.create_publisher(JointState, topics.ACTION, topics.qos("loop"))
         self.active_pub = self.create_publisher(String, topics.ACTIVE_POLICY, topics.qos("latched"))
         self.status_pub = self.create_publisher(String, topics.POLICY_STATUS, topics.qos("latched"))
+        self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.robot_qos("diagnostics"))
+        self._reporter = Reporter(f"{self.get_name()}: policy", "observations", "actions",
+                                  ("bad_length", "non_finite", "rejected_swaps"))
         self._control_group = control
         self.obs_sub = None if self.wait_for_action_subscribers > 0 else self._subscribe_observations()
         self.create_timer(1.0, self.publish_status)
@@ -252,7 +280,13 @@ class PolicyNode(Node):
         return d
 
     def publish_status(self) -> None:
-        self.status_pub.publish(String(data=json.dumps(self.status())))
+        st = self.status()
+        self.status_pub.publish(String(data=json.dumps(st)))
+        lat = st.get("latency_ms")
+        counts = {k: v for k, v in st.items() if isinstance(v, int)}
+        self.diag_pub.publish(diagnostic_array(self, self._reporter.report(
+            time.monotonic(), "serving", True, counts, {"interface": "qmlp", "backend": self.backend},
+            {"latency_ms": lat} if isinstance(lat, dict) else None)))
 
 
 def close(node: PolicyNode) -> None:
@@ -262,19 +296,61 @@ def close(node: PolicyNode) -> None:
     print("policy_node counts: " + json.dumps(node.status()), flush=True)
 
 
+def read_interface() -> str:
+    """The `interface` parameter this process's policy node gets (-p, --params-file, remapped node name).
+
+    The node class depends on it (a plain node or a lifecycle node), so it is read before the
+    node exists, from a short-lived probe node of the same name: rcl resolves the overrides
+    exactly as it will for the node itself. The probe costs about 5 ms (the process's first
+    node pays DDS's start, which the real node then does not).
+    """
+    import rclpy
+
+    from .robot_interface import INTERFACES, StartError
+
+    probe = rclpy.create_node("policy_node", start_parameter_services=False, enable_rosout=False)
+    try:
+        value = probe.declare_parameter("interface", "qmlp").value
+    except Exception as e:  # an override of another type (rclpy's InvalidParameterTypeException)
+        raise StartError(f"interface must be one of {', '.join(INTERFACES)}, got an invalid value ({e})") from None
+    finally:
+        probe.destroy_node()
+    if value not in INTERFACES:
+        raise StartError(f"interface must be one of {', '.join(INTERFACES)}, got {value!r}")
+    return str(value)
+
+
+def make_node() -> Node:
+    """The policy node of this process's `interface`: PolicyNode (qmlp) or RobotPolicyNode (robot)."""
+    if read_interface() == "robot":
+        from .robot_node import RobotPolicyNode
+
+        return RobotPolicyNode()
+    return PolicyNode()
+
+
+def _close(node) -> None:
+    if isinstance(node, PolicyNode):
+        close(node)
+    else:
+        node.close()
+
+
 def main(args: list[str] | None = None) -> int:
-    """Run the node until SIGINT/SIGTERM; 2 if the initial policy is rejected.
+    """Run the node until SIGINT/SIGTERM; 2 if the initial policy is rejected (or, in robot
+    mode, a parameter is invalid or autostart's configure fails).
 
     The one node idiom (sim_bridge.ros_process.run_node): the control path has the main
     thread, services and the status timer an executor on a second one.
     """
+    from .robot_interface import StartError
 
-    def run(node: PolicyNode, _executor) -> int:
+    def run(node, _executor) -> int:
         node.run_control()
         return 0
 
     try:
-        return run_node(PolicyNode, run, argv=sys.argv if args is None else args, executor="thread", close=close)
-    except SwapRejected as e:
+        return run_node(make_node, run, argv=sys.argv if args is None else args, executor="thread", close=_close)
+    except (SwapRejected, StartError) as e:
         print(f"qmlp policy-node: error: {e}", flush=True)
         return 2

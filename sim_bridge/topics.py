@@ -141,3 +141,53 @@ def stamp_to_ns(stamp) -> int:
 
 def ns_to_seconds(ns: int) -> float:
     return ns / 1e9
+
+
+# --- the robot interface (issue 13): the standard topics a robot's drivers speak ------------------
+# Not in TOPICS: these are the policy node's `interface robot` topics (and, later, the bridge's
+# when it plays the robot); the README's robot-interface table is written from ROBOT_TOPICS.
+ODOM = "/odom"
+EFFORT_COMMANDS = "/effort_controller/commands"
+DIAGNOSTICS = "/diagnostics"
+
+ROBOT_QOS_DOC = {
+    "state": "reliable, volatile, keep last 10: what ros2_control's joint_state_broadcaster offers (the system "
+             "default QoS); a reliable reader matches only reliable writers, so for a driver publishing "
+             "sensor-data (best-effort) QoS set the policy node's `state_qos` to best_effort. Older states "
+             "are of no use to a controller, so the reader keeps only 10",
+    "command": "reliable, volatile, keep last 10: what a forward_command_controller subscribes with (the "
+               "system default QoS); a reliable writer matches reliable and best-effort readers",
+    "diagnostics": "reliable, volatile, keep last 10: what diagnostic_aggregator, rqt_robot_monitor and "
+                   "Foxglove read",
+}
+
+ROBOT_TOPICS = (
+    TopicSpec(JOINT_STATES, "sensor_msgs/msg/JointState", "state", "the robot's state rate",
+              "name, position (rad or m), velocity (rad/s or m/s); matched by name, any order", "robot"),
+    TopicSpec(ODOM, "nav_msgs/msg/Odometry", "state", "with each joint state (same stamp), free-base robots",
+              "pose of base_link in odom (m, quaternion), twist in base_link (m/s, rad/s)", "robot"),
+    TopicSpec(EFFORT_COMMANDS, "std_msgs/msg/Float64MultiArray", "command", "one per state acted on",
+              "data = one value per action joint, the layout's order: N m or N (effort) or the env's action "
+              "units (normalized)", "policy node"),
+    TopicSpec(DIAGNOSTICS, "diagnostic_msgs/msg/DiagnosticArray", "diagnostics", "1 Hz",
+              "one DiagnosticStatus per node: level, message, key/value counts, rates, latency", "policy node"),
+)
+
+
+def robot_qos(kind: str, best_effort: bool = False):
+    """The rclpy QoSProfile for a ROBOT_QOS_DOC key; `best_effort=True` for a best-effort state reader."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    if kind not in ROBOT_QOS_DOC:
+        raise KeyError(kind)
+    reliability = ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=reliability,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def robot_markdown_table() -> str:
+    """The README's robot-interface topic table, written from ROBOT_TOPICS and ROBOT_QOS_DOC."""
+    rows = ["| topic | type | QoS | rate | units / content | publisher |", "|---|---|---|---|---|---|"]
+    rows += [f"| `{t.name}` | {t.type} | {t.qos} | {t.rate} | {t.units} | {t.publisher} |" for t in ROBOT_TOPICS]
+    rows += [""] + [f"- **{k}**: {v}" for k, v in ROBOT_QOS_DOC.items()]
+    return "\n".join(rows)

@@ -1,5 +1,8 @@
 """`qmlp policy-node` and `qmlp swap`: the policy on ROS 2, and swapping it at runtime.
 
+`qmlp policy-node --interface robot` drives a robot over standard topics (/joint_states,
+/odom, /effort_controller/commands) as a lifecycle node; see qmlp_ros/robot_node.py.
+
 Both accept standard ROS arguments after `--ros-args`, to the end of the line (e.g.
 `-r __node:=my_policy`, `-p policy_dir:=/srv/policies`).
 """
@@ -24,6 +27,15 @@ def register(sub) -> None:
     p.add_argument("--backend", choices=("numpy", "onnxruntime"),
                    help="what computes the action (default numpy); onnxruntime also runs .onnx files from "
                         "`qmlp export --onnx`")
+    p.add_argument("--interface", choices=("qmlp", "robot"),
+                   help="qmlp (default): /qmlp/observation in, /qmlp/action out; robot: /joint_states (+ /odom) in, "
+                        "/effort_controller/commands out, a lifecycle node (README 'The robot interface')")
+    p.add_argument("--control-mode", choices=("on_state", "timer"),
+                   help="robot: answer each state (on_state, default) or act every control period (timer)")
+    p.add_argument("--command-interface", choices=("effort", "normalized"),
+                   help="robot: commands as efforts, action x gear (default), or the action itself")
+    p.add_argument("--autostart", action="store_true", default=None,
+                   help="robot: configure and activate at start (default: wait unconfigured for the lifecycle)")
     add_ros_args(p)
     p.set_defaults(func=run_policy_node)
 
@@ -47,7 +59,9 @@ def run_policy_node(args: argparse.Namespace) -> int:
         except FileNotFoundError as e:
             raise CLIError(str(e)) from None
     params = {"policy": os.path.abspath(policy) if policy else None, "policy_dir": args.policy_dir, "env": args.env,
-              "wait_for_action_subscribers": args.wait_for_action_subscribers, "backend": args.backend}
+              "wait_for_action_subscribers": args.wait_for_action_subscribers, "backend": args.backend,
+              "interface": args.interface, "control_mode": args.control_mode,
+              "command_interface": args.command_interface, "autostart": "true" if args.autostart else None}
     from qmlp_ros.policy_node import main
     from sim_bridge.ros_process import RosArgsError
 
