@@ -38,6 +38,7 @@ import dataclasses
 import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -136,11 +137,13 @@ class Trainer:
 
     `seeds` None: one run of cfg.seed in `run_dirs` (one directory), reported as a single run
     (a progress bar on a terminal, else a line per evaluation). A list: a seed batch (its own
-    seed field ignored), one line per evaluation naming every seed.
+    seed field ignored), one line per evaluation naming every seed. `on_checkpoint(run_dir, step)`, if
+    given, is called once a seed's checkpoint is complete on disk (a sweep copies the run directory there).
     """
 
     def __init__(self, cfg: TrainConfig, run_dirs: str | Path | list[Path], seeds: list[int] | None = None, *,
-                 progress_bar: bool | None = None, log=print) -> None:
+                 progress_bar: bool | None = None, log=print,
+                 on_checkpoint: Callable[[Path, int], None] | None = None) -> None:
         self.cfg = cfg = cfg.resolved().check()
         self.batch = seeds is not None
         if seeds is None:
@@ -151,7 +154,7 @@ class Trainer:
             dirs = [Path(d) for d in ([run_dirs] if isinstance(run_dirs, str | Path) else run_dirs)]
         if len(seeds) != len(dirs) or not seeds:
             raise ValueError(f"{len(seeds)} seeds but {len(dirs)} run directories")
-        self.seeds, self.K, self.log = list(seeds), len(seeds), log
+        self.seeds, self.K, self.log, self.on_checkpoint = list(seeds), len(seeds), log, on_checkpoint
         self.progress_bar = (not self.batch and sys.stderr.isatty()) if progress_bar is None else progress_bar
         torch.set_num_threads(cfg.threads)
         self.runs: list[SeedRun] = []
@@ -319,6 +322,8 @@ class Trainer:
         save_checkpoint(r.run_dir, state, self.t)
         r.ckpt_step = self.t
         self._save_actor(k, "last.safetensors", r.last_eval["eval_mean_return"] if r.last_eval else None)
+        if self.on_checkpoint is not None:
+            self.on_checkpoint(r.run_dir, self.t)
 
     def _restore(self, states: list[dict | None]) -> np.ndarray:
         """Every seed from its latest checkpoint (all at one step); the observations to go on from."""
