@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import JointState
@@ -81,6 +82,9 @@ class TestRobot:
                                       topics.qos("latched"))
         self.node.create_subscription(String, topics.ACTIVE_POLICY, lambda m: self.active.append(json.loads(m.data)),
                                       topics.qos("latched"))
+        self.diagnostics: list[DiagnosticStatus] = []
+        self.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, lambda m: self.diagnostics.extend(m.status),
+                                      topics.robot_qos("diagnostics"))
         self._last_stamp = 0
         self.sent: list[tuple[int, np.ndarray]] = []
         """(stamp_ns, the env's observation) of every state published by publish_state()"""

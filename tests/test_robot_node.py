@@ -30,6 +30,7 @@ from rosgraph_msgs.msg import Clock
 from policies.arch import ActorSpec
 from policies.networks import make_actor
 from policies.policy_file import PolicyCard, load_policy, save_policy
+from qmlp_ros import diagnostics as D
 from qmlp_ros.swap_client import swap
 from qmlp_ros.testing import random_policy
 from sim_bridge import topics
@@ -175,7 +176,7 @@ def test_lifecycle_no_command_before_activate_one_zero_at_deactivate_and_a_swap_
     result: dict = {}
     swapper = None
     used = []
-    for k in range(150):
+    for k in range(20_000):  # until the swap is done (its client starts a DDS participant: seconds) and 20 more
         if k == 20:
             ok, why = swap(str(other), timeout=20)
             assert not ok and "layout must stay the same" in why, why
@@ -267,7 +268,16 @@ def test_bad_input_is_counted_never_acted_on(procs, robot_factory, tmp_path):
     out = node.output()
     for kind in expected:
         assert f"({kind}: 1 so far)" in out, (kind, out[-3000:])
+    # /diagnostics said so: a WARN naming the problems in the period they came
+    warn = [d for d in robot.diagnostics if d.level == bytes([D.WARN]) and "rejected missing joint" in d.message]
+    assert warn and warn[0].name == "policy_node: policy", [(d.level, d.message) for d in robot.diagnostics]
+    assert {kv.key: kv.value for kv in robot.diagnostics[-1].values}["withheld_stale"] == "1"
+    # SIGINT while active: deactivate first, so the robot gets its zero command
+    n = len(robot.commands)
     assert node.stop() == 0
+    robot.wait(lambda: len(robot.commands) > n, 10, "the zero command at exit")
+    robot.spin(0.2)
+    assert len(robot.commands) == n + 1 and not robot.commands[-1].data.any()
 
 
 # --- timer mode ---------------------------------------------------------------------------------------------
@@ -361,3 +371,29 @@ def test_timer_mode_with_use_sim_time_ticks_on_clock(procs, robot_factory, tmp_p
     robot.spin(0.5)  # the clock stops: no ticks
     assert len(robot.commands) == n, "no tick without /clock advancing"
     assert node.alive() and node.stop() == 0
+
+
+# --- start-up refusals, and the qmlp interface's diagnostics ----------------------------------------------
+@pytest.mark.timeout(120)
+def test_refusals_at_start_name_the_reason(procs, tmp_path):
+    bogus = procs.start(qmlp_cmd("policy-node", "--policy", str(random_policy(tmp_path / "hc.safetensors")),
+                                 "--ros-args", "-p", "interface:=bogus"), "bogus")
+    ant = procs.start(qmlp_cmd("policy-node", "--interface", "robot", "--autostart", "--policy",
+                               str(random_policy(tmp_path / "ant.safetensors", "Ant-v5"))), "ant")
+    assert bogus.wait(60) == 2
+    assert "qmlp policy-node: error: interface must be one of qmlp, robot, got 'bogus'" in bogus.output()
+    assert ant.wait(60) == 2, ant.output()
+    out = ant.output()  # Ant-v5 with its default options observes contact forces: refused, with the fix
+    assert "autostart: configure failed" in out and "cfrc_ext" in out and "include_cfrc_ext_in_observation=False" in out
+
+
+@pytest.mark.timeout(60)
+def test_qmlp_interface_publishes_diagnostics_too(procs, robot_factory, tmp_path):
+    robot = robot_factory("HalfCheetah-v5", {}, layout_for("HalfCheetah-v5").action_joints)
+    node = procs.start(qmlp_cmd("policy-node", "--policy", str(random_policy(tmp_path / "p.safetensors"))), "qmlp")
+    robot.wait(lambda: len(robot.diagnostics) >= 2, 30, "two /diagnostics messages")
+    d = robot.diagnostics[-1]
+    values = {kv.key: kv.value for kv in d.values}
+    assert d.name == "policy_node: policy" and values["interface"] == "qmlp" and values["state"] == "serving"
+    assert d.level == bytes([D.WARN]) and d.message.startswith("no observations"), d.message  # nothing to answer yet
+    assert node.stop() == 0
