@@ -220,3 +220,29 @@ def test_bipedal_walker_replays_from_its_actions(walker_bag, tmp_path):
         np.testing.assert_array_equal(a, expect, err_msg=f"step {k}")
     res = render_bag(walker_bag, tmp_path / "w.mp4", width=120, height=80)
     assert res.frames == STEPS + 1 and res.fps == pytest.approx(50.0) and res.gl == "pygame"
+
+
+# --- headless OpenGL ---------------------------------------------------------------------------------
+def test_no_gl_backend_says_what_to_install(monkeypatch):
+    from qmlp_ros.bag import render
+
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    monkeypatch.setattr(render, "_probe", lambda backend: f"cannot open {backend}")
+    with pytest.raises(RenderError) as e:
+        render.gl_backend()
+    msg = str(e.value)
+    assert "egl: cannot open egl; osmesa: cannot open osmesa" in msg
+    assert "apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri" in msg and "apt-get install libosmesa6" in msg
+
+
+def test_a_backend_that_fails_at_the_first_frame_names_its_package(cheetah_bag, tmp_path):
+    from qmlp_ros.bag.render import _probe
+
+    if not _probe("osmesa"):
+        pytest.skip("OSMesa works on this machine: nothing fails")
+    r = subprocess.run(qmlp_cmd("bag", "render", str(cheetah_bag), "--out", str(tmp_path / "x.mp4"), "--width",
+                                str(W), "--height", str(H)), capture_output=True, text=True, timeout=120,
+                       env=child_env(None, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa"))
+    assert r.returncode != 0
+    assert "MuJoCo could not render with MUJOCO_GL=osmesa" in r.stderr and "libosmesa6" in r.stderr, r.stderr
+    assert not (tmp_path / "x.mp4").exists()

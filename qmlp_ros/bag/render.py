@@ -134,10 +134,6 @@ def flag_names(flags: int) -> list[str]:
     return [name for bit, name in FLAG_NAMES if int(flags) & bit]
 
 
-def _ns(stamp) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def read_recording(bag: Path | str, env: str | None = None, source: str = "auto") -> Recording:
     """The frames of a bag: its states (or its actions, source `actions`), steps and episode starts.
 
@@ -167,11 +163,11 @@ def read_recording(bag: Path | str, env: str | None = None, source: str = "auto"
                                                          int(round(float(e.get("stamp", 0.0)) * 1e9)),
                                                          dict(e.get("dynamics") or {}))
         elif m.topic == T.STEP:
-            steps.append((_ns(m.msg.header.stamp), list(m.msg.position), list(m.msg.effort)))
+            steps.append((T.stamp_to_ns(m.msg.header.stamp), list(m.msg.position), list(m.msg.effort)))
         else:
             if not names:
                 names = tuple(m.msg.name)
-            states[_ns(m.msg.header.stamp)] = np.asarray(m.msg.position, dtype=np.float64)
+            states[T.stamp_to_ns(m.msg.header.stamp)] = np.asarray(m.msg.position, dtype=np.float64)
     if source == "auto":
         source = "state" if states else "actions"
     if source == "state" and not states:
