@@ -36,8 +36,10 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from qmlp_ros.bag.space import DEFAULT_MIN_FREE_MB, default_log_dir
 from sim_bridge.params import BridgeConfig, changed, config_from_values, perturbations
@@ -182,7 +184,7 @@ class Monitor:
         self.policy_status: dict = {}
         self.bridge_status: dict = {}
         self.recorder_status: dict = {}
-        self.on_episode_end = None
+        self.on_episode_end: Callable[[dict], None] | None = None
 
         def on_event(m):
             e = json.loads(m.data)
@@ -192,13 +194,13 @@ class Monitor:
                 self.on_episode_end(e)
 
         self.node.create_subscription(String, topics.EPISODE, on_event, topics.qos("events"))
-        self.node.create_subscription(String, topics.POLICY_STATUS,
-                                      lambda m: setattr(self, "policy_status", json.loads(m.data)), topics.qos("latched"))
-        self.node.create_subscription(String, topics.BRIDGE_STATUS,
-                                      lambda m: setattr(self, "bridge_status", json.loads(m.data)), topics.qos("latched"))
-        self.node.create_subscription(String, topics.RECORDER_STATUS,
-                                      lambda m: setattr(self, "recorder_status", json.loads(m.data)),
-                                      topics.qos("latched"))
+        def keep(attr: str) -> Callable[[Any], None]:
+            """A callback that keeps a latched JSON topic's last value in self.<attr>."""
+            return lambda m: setattr(self, attr, json.loads(m.data))
+
+        self.node.create_subscription(String, topics.POLICY_STATUS, keep("policy_status"), topics.qos("latched"))
+        self.node.create_subscription(String, topics.BRIDGE_STATUS, keep("bridge_status"), topics.qos("latched"))
+        self.node.create_subscription(String, topics.RECORDER_STATUS, keep("recorder_status"), topics.qos("latched"))
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self._stop = threading.Event()
@@ -337,7 +339,8 @@ class SimRun:
         self._deadline = time.monotonic() + cfg.timeout
 
     def _spawn(self, name: str, mode: str) -> None:
-        env = child_env(PYTHONUNBUFFERED="1", **{PARENT_PID_VAR: str(os.getpid())})  # see exit_with_parent
+        env = child_env(PYTHONUNBUFFERED="1")
+        env[PARENT_PID_VAR] = str(os.getpid())  # see exit_with_parent
         with open(self.logs[name], mode) as log:
             self.procs[name] = subprocess.Popen(self.argv[name], env=env, stdout=log, stderr=subprocess.STDOUT,
                                                 start_new_session=True)

@@ -123,6 +123,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from typing import Any, cast
 
 import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -200,7 +201,7 @@ class BridgeNode(Node):
             raise BridgeError("; ".join(bad))
         self._seed_base, self._seed_index = self.cfg.seed, 0
         self._apply(self.cfg)
-        self.stepper = Stepper(self.core, self.limits.dt, self.cfg, time.monotonic())
+        self.stepper = Stepper(self.core, info.dt, self.cfg, time.monotonic())
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._on_parameters_set)
 
@@ -240,12 +241,12 @@ class BridgeNode(Node):
         self.reset_pending = False
         self.stop_requested = False
         self.done = False
-        self.executor_ref = None
+        self.executor_ref: Any = None  # the executor run() was given: services and parameters are spun on it
         self._next_housekeeping = 0.0
         self._next_status = 0.0
         self._status_since = (0, time.monotonic())  # (core steps, wall) at the last published status
-        self._started_wall = None  # when the first episode began
-        self._perturb_json = None
+        self._started_wall: float | None = None  # when the first episode began
+        self._perturb_json: str | None = None
 
     # --- parameters ------------------------------------------------------------------------
     def _declare_config(self) -> BridgeConfig:
@@ -455,7 +456,8 @@ class BridgeNode(Node):
     # --- one env step and what it publishes ----------------------------------------------------
     def _step(self, action: np.ndarray, answers_ns: int, flags: int) -> bool:
         r = self.core.step(action, tag=(answers_ns, flags), checked=True)
-        applied_ns, applied_flags = r.applied_tag if r.applied_tag is not None else (NO_STAMP, 0)
+        tag = cast("tuple[int, int] | None", r.applied_tag)  # the (answers_ns, flags) given to core.step
+        applied_ns, applied_flags = tag if tag is not None else (NO_STAMP, 0)
         self.t_ns += self.dt_ns
         ns = self.t_ns
         done = r.terminated or r.truncated

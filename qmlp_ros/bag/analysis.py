@@ -192,11 +192,10 @@ def attach_episode_events(episodes: list[dict[str, Any]], events: Sequence[JsonM
     Robust to the event format: an end event is one with `event` (or `type`) "end" and an
     `episode` index; `return` and `length` are taken if present.
     """
-    ends = {}
+    ends: dict[int, dict[str, Any]] = {}
     for e in events:
-        v = e.value
-        if str(v.get("event", v.get("type", ""))).lower() == "end" and "episode" in v:
-            ends[int(v["episode"])] = v
+        if str(e.value.get("event", e.value.get("type", ""))).lower() == "end" and "episode" in e.value:
+            ends[int(e.value["episode"])] = e.value
     disagree = 0
     for ep in episodes:
         v = ends.get(ep["episode"])
@@ -311,7 +310,7 @@ def stale_actions(observations: Sequence[Stamped], actions: Sequence[Stamped], s
 class StepLag(NamedTuple):
     """How old the observation answered by a step's applied action was."""
 
-    index: int
+    index: int  # type: ignore[assignment]  # shadows tuple.index; the field's name is the API
     """position among all step records"""
     episode: int
     step: int
@@ -402,7 +401,7 @@ def swap_points(active: Sequence[JsonMessage], steps: Sequence[StepRecord], dt_n
             index.setdefault(s.stamp_ns - dt_ns, (s.episode, s.step - 1))
     for s in steps:
         index[s.stamp_ns] = (s.episode, s.step)
-    out = []
+    out: list[dict[str, Any]] = []
     for m in active:
         v = m.value
         since = v.get("since_stamp_ns")
@@ -512,7 +511,9 @@ def analyze_records(rec: RunRecords, bag: str = "") -> BagAnalysis:
         else:
             nominal, source = float(np.median(intervals)), "median interval (rate_factor not in the run metadata)"
             warnings.append("jitter is against the median interval: the run metadata gives no rate_factor")
-        jitter = jitter_stats(intervals, nominal) | {"nominal_source": source}
+        stats = jitter_stats(intervals, nominal)
+        assert stats is not None  # intervals.size > 0
+        jitter = stats | {"nominal_source": source}
         if bridge and "period_error_ms" in bridge:
             jitter["bridge_period_error_ms"] = bridge["period_error_ms"]
 
@@ -597,8 +598,8 @@ def render(a: BagAnalysis) -> str:
         where = (f"effect at step {eff['step']} of episode {eff['episode']} (record {eff['index']}, "
                  f"delay {eff['delay_steps']})" if eff else "no step applied the new policy")
         L.append(f"swap {w['swap']}: {w['path']} from observation {obs['index']} of episode {obs['episode']}; {where}")
-    for w in a.warnings:
-        L.append(f"warning:  {w}")
+    for text in a.warnings:
+        L.append(f"warning:  {text}")
     return "\n".join(L)
 
 
