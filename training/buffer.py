@@ -64,6 +64,8 @@ class ReplayBuffer:
         """transitions ever added (the log's length)"""
         self.saved = [0] * self.K
         """per seed: transitions already written by save_new"""
+        self._kept: dict[int, tuple[Tensor, Tensor, Tensor, Batch]] = {}
+        """batch size -> (indices, flat indices, rows, Batch of views of the rows): sample(reuse=True)'s tensors"""
 
     def __len__(self) -> int:
         return min(self.total, self.capacity)
@@ -78,9 +80,17 @@ class ReplayBuffer:
         self.np["not_done"][:, i, 0] = 1.0 - np.asarray(terminated, np.float32)
         self.total += 1
 
-    def sample(self, batch_size: int) -> Batch:
-        """(K, B, ...) batch; seed k's indices drawn from seed k's generator."""
+    def sample(self, batch_size: int, *, reuse: bool = False) -> Batch:
+        """(K, B, ...) batch; seed k's indices drawn from seed k's generator.
+
+        reuse: the same draws, written into tensors this buffer keeps, which the next
+        reuse=True sample overwrites; no allocation and no new views (a third of the cost of
+        a sample, measured: benchmarks/README.md), for a loop that is done with each batch
+        before it draws the next (the trainer).
+        """
         n = len(self)
+        if reuse:
+            return self._sample_kept(n, batch_size)
         if self.K == 1:
             idx = torch.randint(0, n, (batch_size,), generator=self.generators[0])
         else:
@@ -88,6 +98,20 @@ class ReplayBuffer:
             idx = idx.add_(self._offsets).view(-1)
         rows = self._rows_t.index_select(0, idx).view(self.K, batch_size, -1)
         return Batch(*(rows[..., self.cols[k]] for k in self.FIELDS))
+
+    def _sample_kept(self, n: int, batch_size: int) -> Batch:
+        if batch_size not in self._kept:
+            idx = torch.empty((self.K, batch_size), dtype=torch.int64)
+            rows = torch.empty((self.K * batch_size, self._rows_t.shape[1]))
+            view = rows.view(self.K, batch_size, -1)
+            self._kept[batch_size] = (idx, idx.view(-1), rows, Batch(*(view[..., self.cols[k]] for k in self.FIELDS)))
+        idx, flat, rows, batch = self._kept[batch_size]
+        for k, g in enumerate(self.generators):
+            torch.randint(0, n, (batch_size,), generator=g, out=idx[k])
+        if self.K > 1:
+            idx.add_(self._offsets)
+        torch.index_select(self._rows_t, 0, flat, out=rows)
+        return batch
 
     # --- checkpoints ----------------------------------------------------------------
     def save_new(self, folder: Path, k: int = 0) -> None:

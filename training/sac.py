@@ -47,8 +47,15 @@ class SAC(StackedAgent):
         """Exploration actions (K, act): a sample of the squashed Gaussian policy (noise from seed k's generator)."""
         eps = self.randn(1)[:, 0].numpy()
         pre = self.actor.pre_tanh_np(obs)
-        mean, log_std = pre[:, : self.act_dim], np.clip(pre[:, self.act_dim :], LOG_STD_MIN, LOG_STD_MAX)
-        return np.tanh(mean + np.exp(log_std) * eps) * self._scale_np + self._offset_np
+        # in place, in float32: tanh(mean + exp(log_std) eps) * scale + offset
+        a = np.clip(pre[:, self.act_dim :], LOG_STD_MIN, LOG_STD_MAX)
+        np.exp(a, out=a)
+        a *= eps
+        a += pre[:, : self.act_dim]
+        np.tanh(a, out=a)
+        a *= self._scale_np
+        a += self._offset_np
+        return a
 
     @torch.inference_mode()
     def update(self, b: Batch) -> None:

@@ -34,6 +34,7 @@ class TD3(StackedAgent):
         self.actor_target = self.actor.flat.clone()
         scale = self.actor.scale
         self.noise_std, self.noise_clip = cfg.target_noise * scale, cfg.noise_clip * scale
+        self._neg_noise_clip = -self.noise_clip
         self.nets = {"actor": self.actor.flat, "actor_target": self.actor_target, "critic": self.critic.flat,
                      "critic_target": self.critic_target}
         self.opts = {"actor_opt": (self.actor_opt, self.actor.flat), "critic_opt": (self.critic_opt, self.critic.flat)}
@@ -43,9 +44,16 @@ class TD3(StackedAgent):
 
     def act(self, obs: np.ndarray, rngs: list[np.random.Generator]) -> np.ndarray:
         """Exploration actions (K, act): actor + N(0, expl_noise * scale), clipped to the bounds."""
-        a = np.tanh(self.actor.pre_tanh_np(obs)) * self._scale_np + self._offset_np
-        noise = np.stack([rng.normal(0.0, self.cfg.expl_noise, self.act_dim) for rng in rngs]).astype(np.float32)
-        return np.clip(a + noise * self._scale_np, self._low_np, self._high_np)
+        # in place, in float32, in the order scale * tanh(pre) + offset + noise * scale: one array each
+        a = np.tanh(self.actor.pre_tanh_np(obs))
+        a *= self._scale_np
+        a += self._offset_np
+        noise = np.empty((len(rngs), self.act_dim), np.float32)
+        for k, rng in enumerate(rngs):
+            noise[k] = rng.normal(0.0, self.cfg.expl_noise, self.act_dim)
+        noise *= self._scale_np
+        noise += a
+        return np.clip(noise, self._low_np, self._high_np, out=noise)
 
     def losses(self) -> dict[str, Tensor]:
         """The last update's losses per seed (K,): critic mse(Q1, y) + mse(Q2, y), actor -mean Q1(s, pi(s))."""
@@ -63,7 +71,7 @@ class TD3(StackedAgent):
         actor, pc = self.actor, self.critic.flat.p
         # --- critic: y = r + gamma (1 - terminal) min_i Q'_i(s', pi'(s') + clipped noise) ---
         noise = self.randn(B).mul_(self.noise_std)
-        noise = torch.maximum(torch.minimum(noise, self.noise_clip), -self.noise_clip)
+        noise = torch.maximum(torch.minimum(noise, self.noise_clip), self._neg_noise_clip)
         next_a = torch.clamp(actor.forward(self.actor_target.p, b.next_obs) + noise, actor.low, actor.high)
         q_next, _ = Q.forward(self.critic_target.p, critic_input(b.next_obs, next_a, 2))
         y = torch.addcmul(b.reward, b.not_done, q_next.view(K, 2, B, 1).amin(1), value=cfg.gamma)

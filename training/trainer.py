@@ -227,7 +227,7 @@ class Trainer:
                 # --- learn -------------------------------------------------------------
                 if self.t >= learning_starts and len(self.buffer) >= cfg.batch_size:
                     for _ in range(cfg.updates_per_step):
-                        self.agent.update(self.buffer.sample(cfg.batch_size))
+                        self.agent.update(self.buffer.sample(cfg.batch_size, reuse=True))
                 # --- evaluate ----------------------------------------------------------
                 if self.t % cfg.eval_every == 0:
                     self._evaluate()
