@@ -41,7 +41,8 @@ def percentiles_ms(seconds: np.ndarray) -> dict[str, float]:
     if not len(seconds):
         return {}
     ms = np.asarray(seconds) * 1e3
-    return {f"p{q}": float(np.percentile(ms, q)) for q in (50, 95, 99)} | {"max": float(ms.max())}
+    p50, p95, p99 = np.percentile(ms, (50, 95, 99))  # one call: this runs beside the control thread
+    return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "max": float(ms.max())}
 
 
 def _fmt(v: object) -> str:

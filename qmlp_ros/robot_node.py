@@ -108,6 +108,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.duration import Duration
+from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.subscription import Subscription
@@ -165,9 +166,13 @@ class RobotPolicyNode(LifecycleNode):
         # --- parameters ---------------------------------------------------------------
         declare_shared_parameters(self)
         for p in ROBOT_PARAMS:
-            if p.name != "interface":  # declared with the shared ones
+            if p.name == "interface":  # declared with the shared ones
+                continue
+            try:
                 self.declare_parameter(p.name, p.default, ParameterDescriptor(
                     type=_TYPES[p.type], read_only=p.read_only, description=p.meaning))
+            except InvalidParameterTypeException as e:  # e.g. max_state_age_s:=1 (an int for a double)
+                raise StartError(f"{p.name} must be a {p.type}, got another type ({e})") from None
         get = self.get_parameter
         for p in ROBOT_PARAMS:
             why = check_param(p.name, get(p.name).value)

@@ -52,7 +52,8 @@ class TestRobot:
     __test__ = False  # not a pytest class
 
     def __init__(self, env_id: str, env_kwargs: dict, action_joints: list[str], command_interface: str = "effort",
-                 seed: int = 0) -> None:
+                 seed: int = 0, joint_states_topic: str = topics.JOINT_STATES,
+                 commands_topic: str = topics.EFFORT_COMMANDS) -> None:
         self.core = SimCore(env_id, env_kwargs=env_kwargs)
         u = self.core.env.unwrapped
         self.joints = MujocoJoints(u.model, u.data)
@@ -71,13 +72,14 @@ class TestRobot:
         self.node = rclpy.create_node("test_robot", context=self.ctx)
         self.ex = SingleThreadedExecutor(context=self.ctx)
         self.ex.add_node(self.node)
-        self.js_pub = self.node.create_publisher(JointState, topics.JOINT_STATES, topics.robot_qos("state"))
+        self.js_pub = self.node.create_publisher(JointState, joint_states_topic, topics.robot_qos("state"))
         self.odom_pub = self.node.create_publisher(Odometry, topics.ODOM, topics.robot_qos("state"))
         self.commands: list[Command] = []
         self.status: list[dict] = []
         self.active: list[dict] = []
-        self.node.create_subscription(Float64MultiArray, topics.EFFORT_COMMANDS,
-                                      lambda m: self.commands.append(Command(m)), topics.robot_qos("command"))
+        self.commands_sub = self.node.create_subscription(Float64MultiArray, commands_topic,
+                                                          lambda m: self.commands.append(Command(m)),
+                                                          topics.robot_qos("command"))
         self.node.create_subscription(String, topics.POLICY_STATUS, lambda m: self.status.append(json.loads(m.data)),
                                       topics.qos("latched"))
         self.node.create_subscription(String, topics.ACTIVE_POLICY, lambda m: self.active.append(json.loads(m.data)),
@@ -109,8 +111,8 @@ class TestRobot:
     def connected(self, timeout: float = 30.0) -> None:
         """The policy node reads our joint states and we read its commands."""
         self.wait(lambda: self.js_pub.get_subscription_count() > 0, timeout, "the policy node's /joint_states reader")
-        sub = next(s for s in self.node.subscriptions if s.topic_name == topics.EFFORT_COMMANDS)
-        self.wait(lambda: self.node.count_publishers(sub.topic_name) > 0, timeout, "the policy node's commands")
+        topic = self.commands_sub.topic_name
+        self.wait(lambda: self.node.count_publishers(topic) > 0, timeout, "the policy node's commands")
         if self.odom_reader is not None:
             self.wait(lambda: self.odom_pub.get_subscription_count() > 0, timeout, "the policy node's /odom reader")
 

@@ -66,9 +66,9 @@ def layout_policy(path, env_id, env_kwargs=None, seed=0, kind="mlp"):
     return path
 
 
-def start(procs, policy, *args, params=()):
-    """The policy node, alone, in robot mode; `params` as name:=value ROS parameters."""
-    ros = [x for p in params for x in ("-p", p)]
+def start(procs, policy, *args, params=(), remaps=()):
+    """The policy node, alone, in robot mode; `params` as name:=value ROS parameters, `remaps` as from:=to."""
+    ros = [x for p in params for x in ("-p", p)] + [x for r in remaps for x in ("-r", r)]
     return procs.start(qmlp_cmd("policy-node", "--policy", str(policy), "--interface", "robot", *args,
                                 *(["--ros-args", *ros] if ros else [])), "policy_node")
 
@@ -104,6 +104,7 @@ def test_parity_with_a_robot(procs, robot_factory, tmp_path, env_id, command_int
                  params=["max_state_age_s:=30.0"])  # wall-clock stamps on a loaded machine: no age limit here
     robot.wait_state("active")
     robot.connected()
+    assert robot.node.count_subscribers(topics.OBSERVATION) == 0, "robot mode never reads /qmlp/observation"
     got = robot.run_episodes(EPISODES, SEED)
 
     core = SimCore(env_id, env_kwargs=env_kwargs)
@@ -347,13 +348,17 @@ def test_timer_mode_commands_at_the_period_and_withholds_stale_states(procs, rob
 
 
 @pytest.mark.timeout(120)
-def test_timer_mode_with_use_sim_time_ticks_on_clock(procs, robot_factory, tmp_path):
+def test_timer_mode_with_use_sim_time_ticks_on_clock_and_topics_move(procs, robot_factory, tmp_path):
+    """Also: the state topic remapped with -r, the commands topic set by its parameter."""
     env_id = "HalfCheetah-v5"
     layout = layout_for(env_id)  # dt 0.05 s of sim time
     pol = layout_policy(tmp_path / "p.safetensors", env_id)
-    robot = robot_factory(env_id, {}, layout.action_joints, "effort")
+    robot = robot_factory(env_id, {}, layout.action_joints, "effort", joint_states_topic="/cheetah/joint_states",
+                          commands_topic="/cheetah/effort_controller/commands")
     robot._clock_pub = robot.node.create_publisher(Clock, topics.CLOCK, topics.qos("clock"))
-    node = start(procs, pol, "--autostart", "--control-mode", "timer", params=["use_sim_time:=true"])
+    node = start(procs, pol, "--autostart", "--control-mode", "timer",
+                 params=["use_sim_time:=true", "commands_topic:=/cheetah/effort_controller/commands"],
+                 remaps=["/joint_states:=/cheetah/joint_states"])
     robot.wait_state("active")
     robot.connected()
     obs = robot.core.reset(seed=0)
