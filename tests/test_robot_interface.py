@@ -250,3 +250,24 @@ def test_readme_and_docstring_tables_are_the_definitions():
     rows = params_markdown_table().split("\n")[2:]
     doc = robot_node.__doc__ or ""
     assert all(row in doc for row in rows), "the node docstring's parameter rows are ROBOT_PARAMS"
+
+
+def test_robot_mode_needs_no_gymnasium_mujoco_or_torch_with_a_card_layout(tmp_path):
+    """What the node imports and runs to configure on a robot, in a fresh interpreter."""
+    import subprocess
+    import sys
+
+    from tests.test_robot_node import layout_policy
+
+    pol = layout_policy(tmp_path / "hopper.safetensors", "Hopper-v5")
+    code = ("import sys\n"
+            "import qmlp_ros.robot_node\n"
+            "from qmlp_ros.policy_swap import validate\n"
+            "from qmlp_ros.robot_interface import RobotControl\n"
+            "from sim_bridge.layouts import policy_layout\n"
+            f"layout, origin = policy_layout(validate({str(pol)!r}, None, None, None).policy.card)\n"
+            "RobotControl(layout, 'timer', 0.1)\n"
+            "print(origin, sorted(m for m in ('gymnasium', 'mujoco', 'torch') if m in sys.modules))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "card []", r.stdout
