@@ -46,6 +46,9 @@ class ActorSpec:
     """the kappa n_f was derived from, if it was (kept for the record)"""
     algo: str = "td3"
     """td3: deterministic actor (one head); sac: Gaussian actor (mean and log_std heads)"""
+    obs_history: int = 1
+    """K: the actor sees the last K observations and the last K - 1 actions (policies.history);
+    1 = the observation alone. N (obs_dim, and so n_f) stays the env's observation size"""
     heads: tuple[str, ...] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -53,7 +56,7 @@ class ActorSpec:
             raise ValueError(f"actor kind {self.kind!r} unknown; expected one of {', '.join(ACTOR_KINDS)}")
         if self.algo not in ALGOS:
             raise ValueError(f"algo {self.algo!r} unknown; expected td3 or sac")
-        for name in ("obs_dim", "act_dim", "hidden"):
+        for name in ("obs_dim", "act_dim", "hidden", "obs_history"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if has_quadratic(self.kind) and self.n_f < 1:
@@ -65,6 +68,11 @@ class ActorSpec:
             raise ValueError(f"a {self.kind} actor has no quadratic branch; n_f must be 0, got {self.n_f}")
         object.__setattr__(self, "heads", ("mu",) if self.algo == "td3" else ("mu", "log_std"))
 
+    @property
+    def input_dim(self) -> int:
+        """The width of the actor's input: K observations and K - 1 actions (obs_dim when K = 1)."""
+        return history_input_dim(self.obs_dim, self.act_dim, self.obs_history)
+
     @classmethod
     def build(
         cls,
@@ -75,25 +83,38 @@ class ActorSpec:
         kappa: float | None = None,
         n_f: int | None = None,
         algo: str = "td3",
+        obs_history: int = 1,
     ) -> ActorSpec:
-        """Spec from the user's knobs: n_f given directly, or derived from kappa (default 1.0)."""
+        """Spec from the user's knobs: n_f given directly, or derived from kappa (default 1.0).
+
+        With an observation history (K > 1) n_f still comes from N, the env's observation size:
+        the paper's formula and feature count, whatever the input's width."""
         if not has_quadratic(kind):
-            return cls(kind, obs_dim, act_dim, hidden, 0, None, algo)
+            return cls(kind, obs_dim, act_dim, hidden, 0, None, algo, obs_history)
         if n_f is None:
             kappa = 1.0 if kappa is None else kappa
             if not (kappa > 0 and math.isfinite(kappa)):
                 raise ValueError(f"kappa must be a positive number, got {kappa}")
             n_f = n_features(obs_dim, kappa)
-        return cls(kind, obs_dim, act_dim, hidden, int(n_f), kappa, algo)
+        return cls(kind, obs_dim, act_dim, hidden, int(n_f), kappa, algo, obs_history)
 
     def to_dict(self) -> dict:
+        """JSON-ready; `obs_history` only when K > 1, so a card without history reads as before it existed."""
         d = asdict(self)
         d.pop("heads")
+        if self.obs_history == 1:
+            d.pop("obs_history")
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> ActorSpec:
-        return cls(**{k: d[k] for k in ("kind", "obs_dim", "act_dim", "hidden", "n_f", "kappa", "algo")})
+        return cls(**{k: d[k] for k in ("kind", "obs_dim", "act_dim", "hidden", "n_f", "kappa", "algo")},
+                   obs_history=int(d.get("obs_history", 1)))
+
+
+def history_input_dim(obs_dim: int, act_dim: int, k: int) -> int:
+    """K observations and K - 1 actions side by side: K N + (K - 1) act_dim."""
+    return k * obs_dim + (k - 1) * act_dim
 
 
 def parameter_counts(spec: ActorSpec) -> dict[str, int]:
@@ -102,7 +123,7 @@ def parameter_counts(spec: ActorSpec) -> dict[str, int]:
     Parts: the MLP trunk (two hidden layers), the MLP's output head(s), the quadratic
     branch's A and B (no bias) and W head(s) (with bias), the linear branch's L head(s).
     """
-    N, n_h, act, n_f = spec.obs_dim, spec.hidden, spec.act_dim, spec.n_f
+    N, n_h, act, n_f = spec.input_dim, spec.hidden, spec.act_dim, spec.n_f  # N: the input width
     heads = len(spec.heads)
     counts = {"mlp.hidden": (N * n_h + n_h) + (n_h * n_h + n_h), "mlp.heads": heads * (n_h * act + act)}
     if has_quadratic(spec.kind):

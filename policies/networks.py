@@ -34,7 +34,7 @@ class Actor(nn.Module):
     def __init__(self, spec: ActorSpec, action_low, action_high) -> None:
         super().__init__()
         self.spec = spec
-        N, n_h, act = spec.obs_dim, spec.hidden, spec.act_dim
+        N, n_h, act = spec.input_dim, spec.hidden, spec.act_dim  # obs_dim, or more with an observation history
         self.l1 = nn.Linear(N, n_h)
         self.l2 = nn.Linear(n_h, n_h)
         self.mlp_heads = nn.ModuleDict({h: nn.Linear(n_h, act) for h in spec.heads})

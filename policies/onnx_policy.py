@@ -133,7 +133,8 @@ def export_onnx(policy: Policy):
     used = graph_tensors(card, policy.tensors)
     graph = helper.make_graph(
         _nodes(card), f"qmlp_{s.kind}_{s.algo}_actor",
-        inputs=[helper.make_tensor_value_info(INPUT, TensorProto.FLOAT, [BATCH, s.obs_dim])],
+        # an actor with an observation history (policies.history) takes the history's input_dim values
+        inputs=[helper.make_tensor_value_info(INPUT, TensorProto.FLOAT, [BATCH, s.input_dim])],
         outputs=[helper.make_tensor_value_info(OUTPUT, TensorProto.FLOAT, [BATCH, s.act_dim])],
         initializer=[numpy_helper.from_array(v, name=k) for k, v in used.items()],
         doc_string=f"{s.kind} {s.algo} actor for {card.env_id}: action = scale * tanh(pre) + offset")
@@ -171,7 +172,7 @@ class OnnxPolicy(Policy):
     model: bytes = field(default=b"", repr=False)
 
     def onnx_actor(self, threads: int = 1) -> OnnxActor:
-        return OnnxActor(self.model, self.card.obs_dim, self.card.act_dim, threads)
+        return OnnxActor(self.model, self.card.input_dim, self.card.act_dim, threads)
 
 
 def load_onnx_policy(
@@ -248,7 +249,7 @@ def _interface_ok(model, card: PolicyCard) -> bool:
     from onnx import TensorProto
 
     g = model.graph
-    return ([sig(v) for v in g.input] == [(INPUT, TensorProto.FLOAT, [BATCH, card.obs_dim])]
+    return ([sig(v) for v in g.input] == [(INPUT, TensorProto.FLOAT, [BATCH, card.input_dim])]
             and [sig(v) for v in g.output] == [(OUTPUT, TensorProto.FLOAT, [BATCH, card.act_dim])])
 
 

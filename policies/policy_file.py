@@ -3,7 +3,10 @@
 Layout: a safetensors file (8-byte little-endian header length, a JSON header, raw tensor
 bytes). The header's `__metadata__` holds `format` ("qmlp-policy"), `format_version`, `card`
 (JSON, see PolicyCard) and `weights_sha256`. Version 2 cards may carry `layout` (the
-observation layout, policies.layout); version 1 files have none and still load. Loading
+observation layout, policies.layout); version 1 files have none and still load. Version 3
+is written for an actor with an observation history (`spec.obs_history` > 1, policies.history),
+so that a qmlp-ros that cannot build its input refuses it by version instead of by shape;
+every other file is still written as version 2. Loading
 never executes code from the file: there is no pickle anywhere on this path, and a pickle or
 torch.save file is refused before anything in it is interpreted.
 
@@ -30,8 +33,10 @@ from .arch import ActorSpec
 
 FORMAT = "qmlp-policy"
 FORMAT_VERSION = 2
-READ_VERSIONS = ("1", "2")
-"""format versions load_policy reads; 1 is 2 without the card's `layout`"""
+HISTORY_FORMAT_VERSION = 3
+"""the version of a file whose actor has an observation history (2 otherwise)"""
+READ_VERSIONS = ("1", "2", "3")
+"""format versions load_policy reads; 1 is 2 without the card's `layout`; 3 is 2 with `spec.obs_history` > 1"""
 MAX_FILE_BYTES = 256 * 2**20
 """Largest policy file we read (256 MiB; a Humanoid Q-MLP is ~1 MB). Bigger ones are refused
 before they are read, so a hostile multi-GB file cannot exhaust memory."""
@@ -68,10 +73,23 @@ class PolicyCard:
     layout: dict | None = None
     """observation layout (ObservationLayout.to_dict(): sources, clips, action joints and gears), or None:
     files written before layouts, and envs without one; sim_bridge.layouts.policy_layout falls back to the env id"""
+    train_perturbations: dict | None = None
+    """the perturbations of the env it was trained in (sim_bridge.params.TRAIN_PERTURBATIONS names, lists for
+    ranges: e.g. {"obs_latency_steps": [0, 2], "mass_scale": [0.8, 1.2]}); {} = none; None = not recorded
+    (files written before training had perturbations: trained without any)"""
 
     @property
     def obs_dim(self) -> int:
         return self.spec.obs_dim
+
+    @property
+    def obs_history(self) -> int:
+        """K: the actor sees the last K observations and K - 1 actions (policies.history); in the card's spec"""
+        return self.spec.obs_history
+
+    @property
+    def input_dim(self) -> int:
+        return self.spec.input_dim
 
     @property
     def act_dim(self) -> int:
@@ -99,9 +117,18 @@ class Policy:
     path: str = ""
 
     def numpy_actor(self):
+        """The NumpyActor of these weights: input -> action (with a history, the input is the history's)."""
         from .numpy_actor import NumpyActor
 
         return NumpyActor(self.card.spec, self.tensors)
+
+    def policy(self, actor=None):
+        """observation -> action as this policy runs: `actor` (default the NumpyActor) with the card's
+        observation history around it (policies.history; reset it at each episode's start)."""
+        from .history import with_history
+
+        c = self.card
+        return with_history(self.numpy_actor() if actor is None else actor, c.spec, c.action_low, c.action_high)
 
     def torch_actor(self):
         """The torch Actor with these weights (imports torch)."""
@@ -148,7 +175,8 @@ def save_policy(path: str | os.PathLike, card: PolicyCard, state_dict) -> str:
     if not card.created:
         card.created = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     digest = weights_sha256(tensors)
-    meta = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "card": card.to_json(), "weights_sha256": digest}
+    version = HISTORY_FORMAT_VERSION if card.spec.obs_history > 1 else FORMAT_VERSION
+    meta = {"format": FORMAT, "format_version": str(version), "card": card.to_json(), "weights_sha256": digest}
     data = save(tensors, metadata=meta)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -249,16 +277,17 @@ def _check_shapes(path: Path, card: PolicyCard, tensors: dict[str, np.ndarray]) 
     import itertools
 
     s = card.spec
-    want = {"l1.weight": (s.hidden, s.obs_dim), "l1.bias": (s.hidden,), "l2.weight": (s.hidden, s.hidden),
+    N = s.input_dim  # the actor's input: obs_dim, or the observation history's width
+    want = {"l1.weight": (s.hidden, N), "l1.bias": (s.hidden,), "l2.weight": (s.hidden, s.hidden),
             "l2.bias": (s.hidden,), "action_scale": (s.act_dim,), "action_offset": (s.act_dim,)}
     for h in s.heads:
         want[f"mlp_heads.{h}.weight"], want[f"mlp_heads.{h}.bias"] = (s.act_dim, s.hidden), (s.act_dim,)
         if s.n_f:
             want[f"W.{h}.weight"], want[f"W.{h}.bias"] = (s.act_dim, s.n_f), (s.act_dim,)
         if s.kind in ("lmlp", "lqmlp"):
-            want[f"L.{h}.weight"], want[f"L.{h}.bias"] = (s.act_dim, s.obs_dim), (s.act_dim,)
+            want[f"L.{h}.weight"], want[f"L.{h}.bias"] = (s.act_dim, N), (s.act_dim,)
     if s.n_f:
-        want["A.weight"] = want["B.weight"] = (s.n_f, s.obs_dim)
+        want["A.weight"] = want["B.weight"] = (s.n_f, N)
     missing = sorted(set(want) - set(tensors))
     extra = sorted(set(tensors) - set(want))
     bad = [f"{k} {tuple(tensors[k].shape)} != {want[k]}" for k in want if k in tensors and tensors[k].shape != want[k]]

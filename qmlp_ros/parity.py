@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from policies.history import reset_policy
 from sim_bridge import topics as T
 from sim_bridge.core import SimCore, episode_seed
 
@@ -216,6 +217,7 @@ def first_difference(rec: RunRecords, act: Callable[[np.ndarray], np.ndarray], c
         e = g[0].episode
         start_ns = g[0].stamp_ns - g[0].step * dt
         obs = core.reset(seed=episode_seed(seed, e))
+        reset_policy(act)  # a history policy starts again, as the policy node does at the episode's first observation
         recorded = obs_by_stamp.get(start_ns)
         if recorded is None:
             return Difference(e, 0, "missing_observation", note="the reset observation is not in the bag")
@@ -270,7 +272,7 @@ def check_parity(cfg: ParityConfig) -> ParityReport:
     # --- in-process: exactly what `qmlp eval` runs --------------------------------------------
     core = make_core()
     try:
-        ref = run_episodes(pol.numpy_actor(), core, cfg.episodes, cfg.seed)
+        ref = run_episodes(pol.policy(), core, cfg.episodes, cfg.seed)
     finally:
         core.close()
 
@@ -294,7 +296,7 @@ def check_parity(cfg: ParityConfig) -> ParityReport:
             rec = read_records(bag)
             core = make_core()
             try:
-                report.first_difference = first_difference(rec, pol.numpy_actor(), core, cfg.seed, cfg.episodes,
+                report.first_difference = first_difference(rec, pol.policy(), core, cfg.seed, cfg.episodes,
                                                            cfg.atol, cfg.rtol)
             finally:
                 core.close()

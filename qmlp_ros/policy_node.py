@@ -17,6 +17,12 @@ Topics
 An action's header.stamp is the stamp of the observation it answers; its `effort` is the
 action (the env's units), `name` is empty. See sim_bridge/topics.py for the convention.
 
+Observation history: a policy whose card has `obs_history` K > 1 acts on the last K
+observations and the last K - 1 actions it sent (policies.history, as in training and `qmlp
+eval`). The node keeps that history per episode: an observation whose header.frame_id is
+`episode_start` (topics.EPISODE_START: the bridge marks each episode's first) starts it
+again, and a swapped-in policy starts its own at its first observation.
+
 Parameters
 | name | type | default | meaning |
 |---|---|---|---|
@@ -74,6 +80,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
+from policies.history import reset_policy
 from sim_bridge import topics
 from sim_bridge.ros_process import Pump, run_node
 
@@ -195,6 +202,8 @@ class PolicyNode(Node):
             self.get_logger().warning(f"observation holds NaN or Inf: no action sent "
                                       f"({self.counts['non_finite']} so far)", throttle_duration_sec=self.throttle)
             return
+        if msg.header.frame_id == topics.EPISODE_START:
+            reset_policy(self.active.actor)  # a new episode: a history policy starts its history again
         action = self.active.actor(obs.astype(np.float32))
         out = self._action
         out.header.stamp = msg.header.stamp

@@ -37,7 +37,8 @@ class Candidate:
     """the resolved path"""
     policy: Policy
     actor: Callable[[np.ndarray], np.ndarray]
-    """NumpyActor or OnnxActor, by the backend: float32 observation -> float32 action"""
+    """NumpyActor or OnnxActor, by the backend: float32 observation -> float32 action; for a policy with an
+    observation history, inside a policies.history.HistoryActor (reset it at each episode's start)"""
 
 
 def resolve_inside(path: str, policy_dir: str | None) -> Path:
@@ -83,10 +84,11 @@ def validate(path: str, policy_dir: str | None, obs_dim: int | None, act_dim: in
 
 
 def make_actor(pol: Policy, backend: str) -> Callable[[np.ndarray], np.ndarray]:
-    """The backend's actor of a loaded policy (an ONNX policy or a policy file, exported in memory)."""
+    """The backend's actor of a loaded policy (an ONNX policy or a policy file, exported in memory),
+    with the policy's observation history around it (policies.history; K = 1: the actor itself)."""
     if backend == "numpy":
-        return pol.numpy_actor()
+        return pol.policy()
     from policies.onnx_policy import OnnxActor, OnnxPolicy, export_onnx
 
     model = pol.model if isinstance(pol, OnnxPolicy) else export_onnx(pol).SerializeToString()
-    return OnnxActor(model, pol.card.obs_dim, pol.card.act_dim)
+    return pol.policy(OnnxActor(model, pol.card.input_dim, pol.card.act_dim))

@@ -211,17 +211,19 @@ class ClosedLoop:
 
 
 def random_policy(path: str | Path, env: str = "HalfCheetah-v5", kind: str = "qmlp", seed: int = 0,
-                  hidden: int = 32) -> Path:
-    """A randomly initialised policy file for `env` (a stand-in actor for loop tests)."""
+                  hidden: int = 32, obs_history: int = 1, train_perturbations: dict | None = None) -> Path:
+    """A randomly initialised policy file for `env` (a stand-in actor for loop tests), optionally with an
+    observation history of `obs_history` K and a card that says it was trained under `train_perturbations`."""
     from policies.arch import ActorSpec
     from policies.networks import make_actor
     from policies.policy_file import PolicyCard, save_policy
     from sim_bridge.envs import env_info
 
     info = env_info(env)
-    spec = ActorSpec.build(kind, info.obs_dim, info.act_dim, hidden, kappa=1.0)
+    spec = ActorSpec.build(kind, info.obs_dim, info.act_dim, hidden, kappa=1.0, obs_history=obs_history)
     actor = make_actor(spec, info.action_low, info.action_high, seed=seed)
-    save_policy(path, PolicyCard(env, spec, info.action_low, info.action_high, seed=seed), actor.state_dict())
+    save_policy(path, PolicyCard(env, spec, info.action_low, info.action_high, seed=seed,
+                                 train_perturbations=train_perturbations), actor.state_dict())
     return Path(path)
 
 @contextlib.contextmanager

@@ -17,10 +17,24 @@ Perturbations the core applies (all off by default; `sim_bridge.perturb` defines
   env produced after step t - k (the reset observation until then); `action_latency_steps
   = k` makes the action MuJoCo receives at step t the one given at step t - k (the safe
   action until then). Order: check, delay, action noise, env; env, obs noise, delay.
+  Either may be a range `(lo, hi)`: each episode's latency is drawn at reset, uniform over
+  the whole steps lo..hi (`perturb.draw_latency`, its own seeded stream); the bridge takes
+  fixed latencies, training a range.
 - dynamics at reset (MuJoCo envs): body mass, friction and actuator gear scales drawn per
   episode from seeded ranges, `DynamicsRanges`.
-Message drop and realtime period jitter are the bridge node's (they concern messages and
-wall time), drawn from the same kind of seeded streams.
+- drops (`drop_prob`, for in-process runs: training and `qmlp eval`): each observation, the
+  reset's included, is lost with probability p, drawn from the stream the bridge draws its
+  drops from, and the step after a lost one applies the held action (the last one given, the
+  safe action at an episode's start) whatever it is given, as the bridge does
+  (`obs_dropped` says so; `evaluate.run_episodes` then does not ask the policy, as the
+  policy node never hears of a dropped observation). The bridge node leaves it at 0 and
+  drops messages itself (sim_bridge.stepper), with the same draws.
+Realtime period jitter is the bridge node's (it concerns wall time).
+
+Seeding without the env: `reset(streams_seed=s)` seeds every perturbation stream (noise,
+dynamics, latency, drops) from s and lets the env's own RNG run on: training resets its
+episodes so (its env seeded once, each episode's perturbations seeded from the episode's
+index), which keeps a run reproducible and resumable at any episode boundary.
 """
 
 from __future__ import annotations
@@ -33,10 +47,15 @@ from .envs import info_of, make_env
 from .noise import ActionNoise, ObservationNoise
 from .perturb import (
     DYNAMICS_STREAM,
+    LATENCY_STREAM,
+    Bernoulli,
     DelayLine,
     DynamicsRanges,
     DynamicsScales,
     MujocoDynamics,
+    StepRange,
+    check_delay_range,
+    draw_latency,
     draw_scales,
     episode_rng,
     mujoco_model,
@@ -68,6 +87,8 @@ class StepResult:
     applied_tag: object = None
     """the `tag` given with the applied action (with action latency: k steps ago); None for
     the safe action that fills the latency line at the start of an episode"""
+    dropped: bool = False
+    """`obs` was lost (drop_prob): the next step applies the held action"""
 
 
 @dataclass
@@ -82,9 +103,9 @@ class SimCore:
     """A Gymnasium env with perturbations; `reset(seed)` then `step(action)` until done."""
 
     def __init__(self, env_id: str, *, action_noise: float = 0.0, obs_noise: float = 0.0, seed: int = 0,
-                 env_kwargs: dict | None = None, safe_action=None, obs_latency_steps: int = 0,
-                 action_latency_steps: int = 0, dynamics: DynamicsRanges | None = None,
-                 perturb_seed: int = 0) -> None:
+                 env_kwargs: dict | None = None, safe_action=None, obs_latency_steps: int | StepRange = 0,
+                 action_latency_steps: int | StepRange = 0, dynamics: DynamicsRanges | None = None,
+                 perturb_seed: int = 0, drop_prob: float = 0.0) -> None:
         self.env_id = env_id
         self.env = make_env(env_id, **(env_kwargs or {}))
         self.info = info_of(self.env, env_id)
@@ -98,8 +119,16 @@ class SimCore:
         self.done = True
         self.safe_action = self.check_safe_action(np.clip(np.zeros(self.info.act_dim), self.low, self.high)
                                                   if safe_action is None else safe_action)
-        self._obs_line = DelayLine(obs_latency_steps)
-        self._act_line = DelayLine(action_latency_steps)
+        self.obs_latency_range = check_delay_range(obs_latency_steps, "obs_latency_steps")
+        self.action_latency_range = check_delay_range(action_latency_steps, "action_latency_steps")
+        self._obs_line = DelayLine(self.obs_latency_range[0])
+        self._act_line = DelayLine(self.action_latency_range[0])
+        self._lat_rng = episode_rng(perturb_seed, seed, LATENCY_STREAM)
+        self.drop = Bernoulli(drop_prob)
+        self.drop.reseed(perturb_seed, seed)
+        self.obs_dropped = False
+        """the observation last returned was lost: the next step applies `held_action`"""
+        self._held = self.safe_action
         model = mujoco_model(self.env)
         self._dynamics = MujocoDynamics(model) if model is not None else None
         self.perturb_seed = int(perturb_seed)
@@ -118,11 +147,13 @@ class SimCore:
         return self._act_line.delay
 
     def set_latency(self, obs_steps: int | None = None, action_steps: int | None = None) -> None:
-        """Change latencies at once (see DelayLine.set_delay for what happens to queued items)."""
+        """Fixed latencies, at once (see DelayLine.set_delay for what happens to queued items)."""
         if obs_steps is not None:
             self._obs_line.set_delay(obs_steps)
+            self.obs_latency_range = (self._obs_line.delay, self._obs_line.delay)
         if action_steps is not None:
             self._act_line.set_delay(action_steps)
+            self.action_latency_range = (self._act_line.delay, self._act_line.delay)
 
     def set_dynamics(self, ranges: DynamicsRanges) -> None:
         """New ranges, drawn from at the next reset; raises ValueError for a non-MuJoCo env."""
@@ -145,24 +176,40 @@ class SimCore:
                              f"[{self.low[i]:g}, {self.high[i]:g}]")
         return a
 
+    @property
+    def held_action(self) -> np.ndarray:
+        """What a step after a dropped observation applies: the last action given, the safe action at first."""
+        return self._held
+
     def set_safe_action(self, action) -> None:
         self.safe_action = self.check_safe_action(action)
 
     # --- episodes ---------------------------------------------------------------------
-    def reset(self, seed: int | None = None) -> np.ndarray:
-        """Start an episode; with `seed`, the env and the noise streams are seeded from it."""
-        if seed is not None:
-            self.action_noise.reseed(seed)
-            self.obs_noise.reseed(seed)
-            self._dyn_rng = episode_rng(self.perturb_seed, seed, DYNAMICS_STREAM)
+    def reset(self, seed: int | None = None, *, streams_seed: int | None = None) -> np.ndarray:
+        """Start an episode; with `seed`, the env and every perturbation stream are seeded from it;
+        with `streams_seed`, the perturbation streams from that instead (without `seed`: the env's RNG runs on)."""
+        s = streams_seed if streams_seed is not None else seed
+        if s is not None:
+            self.action_noise.reseed(s)
+            self.obs_noise.reseed(s)
+            self._dyn_rng = episode_rng(self.perturb_seed, s, DYNAMICS_STREAM)
+            self._lat_rng = episode_rng(self.perturb_seed, s, LATENCY_STREAM)
+            self.drop.reseed(self.perturb_seed, s)
         self.scales = draw_scales(self.dynamics, self._dyn_rng)
         if self._dynamics is not None:
             self._dynamics.apply(self.scales)
+        if self.obs_latency_range[0] < self.obs_latency_range[1] or \
+                self.action_latency_range[0] < self.action_latency_range[1]:
+            k_obs, k_act = draw_latency(self.obs_latency_range, self.action_latency_range, self._lat_rng)
+            self._obs_line.set_delay(k_obs)
+            self._act_line.set_delay(k_act)
         raw, _ = self.env.reset(seed=seed)
         self.episode_return, self.episode_length, self.done = 0.0, 0, False
         obs = self.obs_noise(np.asarray(raw, np.float64))
         self._obs_line.reset(obs)
         self._act_line.reset((self.safe_action, None))
+        self._held = self.safe_action
+        self.obs_dropped = self.drop.draw()
         return obs
 
     def check_action(self, action) -> np.ndarray:
@@ -200,7 +247,13 @@ class SimCore:
         """
         if self.done:
             raise RuntimeError("step() after the episode ended: call reset() first")
-        a, tag = self._act_line.push((action if checked else self.check_action(action), tag))
+        if self.obs_dropped:  # the policy never saw the observation: the held action, as the bridge applies
+            action, checked = self._held, True
+        elif action is None:
+            raise ValueError("step(None) is for a step after a dropped observation (obs_dropped)")
+        given = np.array(action) if checked else self.check_action(action)  # a copy: the latency line keeps it
+        self._held = given
+        a, tag = self._act_line.push((given, tag))
         a = self.action_noise(a)
         raw, reward, terminated, truncated, info = self.env.step(a)
         raw = np.asarray(raw, np.float64)
@@ -211,7 +264,8 @@ class SimCore:
             self.done = True
             self.counters.episodes += 1
         obs = self._obs_line.push(self.obs_noise(raw))
-        return StepResult(obs, float(reward), bool(terminated), bool(truncated), raw, a, info, tag)
+        self.obs_dropped = self.drop.draw()
+        return StepResult(obs, float(reward), bool(terminated), bool(truncated), raw, a, info, tag, self.obs_dropped)
 
     def close(self) -> None:
         self.env.close()

@@ -11,7 +11,7 @@ Usage:
 |----------------------|--------------------------|---------|---------------------------|---------|
 | /clock               | rosgraph_msgs/Clock      | clock   | every step and reset      | sim time: +dt per env step and per reset, never backwards |
 | /joint_states        | sensor_msgs/JointState   | loop    | every step and reset      | MuJoCo hinge/slide joints (sim_bridge/joints.py) |
-| /qmlp/observation    | sensor_msgs/JointState   | loop    | every step and reset      | position = the env's observation (after noise, latency); header.stamp = its id |
+| /qmlp/observation    | sensor_msgs/JointState   | loop    | every step and reset      | position = the env's observation (after noise, latency); header.stamp = its id; header.frame_id = `episode_start` on an episode's first (topics.EPISODE_START) |
 | /qmlp/action (sub)   | sensor_msgs/JointState   | loop    | one per observation       | effort = action; header.stamp = stamp of the observation it answers |
 | /qmlp/step           | sensor_msgs/JointState   | loop    | every step                | name = STEP_FIELDS, position = their values, effort = applied action |
 | /qmlp/sim_state      | sensor_msgs/JointState   | loop    | every step and reset      | MuJoCo envs: name = time, qpos/.., qvel/.., act/..; position = the full state (sim_bridge/sim_state.py) |
@@ -226,6 +226,7 @@ class BridgeNode(Node):
         # --- preallocated messages ----------------------------------------------------------
         self.joints = joint_reader(self.core.env)
         self.msg_obs = JointState()
+        self._episode_start = False
         self.msg_step = JointState(name=list(T.STEP_FIELDS))
         self.msg_joints = JointState(name=list(self.joints.names))
         self.msg_clock = Clock()
@@ -479,6 +480,8 @@ class BridgeNode(Node):
             return  # dropped
         m = self.msg_obs
         _stamp(m.header.stamp, ns)
+        m.header.frame_id = T.EPISODE_START if self._episode_start else ""  # a history policy starts again here
+        self._episode_start = False
         m.position = obs
         self.pub_obs.publish(m)
 
@@ -514,6 +517,7 @@ class BridgeNode(Node):
         self.t_ns += self.dt_ns
         ns = self.t_ns
         self.stepper.begin_episode(ns, time.monotonic(), self.cfg.perturb_seed, self.episode_seed)
+        self._episode_start = True  # the episode's first published observation says so (topics.EPISODE_START)
         self._publish_event({"event": "start", "episode": self.episode, "seed": self.episode_seed,
                              "stamp": ns / 1e9, "dynamics": self.core.scales.as_dict()})
         self._publish_perturbations()

@@ -90,6 +90,12 @@ PERTURBATIONS = ("action_noise", "obs_noise", "obs_latency_steps", "action_laten
                  "action_latency_ms", "drop_prob", "period_jitter", "mass_scale", "friction_scale", "gear_scale",
                  "perturb_seed")
 """the sim-to-real fields (published on /qmlp/perturbations; `qmlp sim`'s "perturbations" flags and run metadata)"""
+TRAIN_PERTURBATIONS = ("action_noise", "obs_noise", "obs_latency_steps", "action_latency_steps", "drop_prob",
+                       "mass_scale", "friction_scale", "gear_scale", "perturb_seed")
+"""the perturbations an in-process run takes (`qmlp train`, evaluation under them): PERTURBATIONS but for
+period_jitter (wall time: the realtime bridge's alone) and the *_latency_ms (the same latency in other units)"""
+LATENCY_RANGES = ("obs_latency_steps", "action_latency_steps")
+"""fixed in the bridge; in training a range [lo, hi] too, drawn per episode at reset (one number k = [k, k])"""
 
 
 @dataclass(frozen=True)
@@ -113,6 +119,84 @@ def perturbations(cfg: BridgeConfig) -> dict:
     base = BridgeConfig()
     return {k: list(v) if isinstance(v, tuple) else v for k in PERTURBATIONS
             if (v := getattr(cfg, k)) != getattr(base, k)}
+
+
+def check_train_perturbations(values: dict, env: EnvLimits | None = None) -> dict:
+    """Training's perturbations (TRAIN_PERTURBATIONS names; latencies a number or [lo, hi]) as the card and
+    config.json keep them: only those off their defaults, JSON-ready (lists for ranges, latencies as
+    [lo, hi]). Raises ValueError listing every problem, as `problems` words it (with `env`, the env's too)."""
+    unknown = sorted(set(values) - set(TRAIN_PERTURBATIONS))
+    if unknown:
+        raise ValueError(f"unknown perturbation {', '.join(unknown)}; training takes {', '.join(TRAIN_PERTURBATIONS)}")
+    from .perturb import check_delay_range
+
+    out: list[str] = []
+    lat: dict = {}
+    scalar: dict = {}
+    for k, v in values.items():
+        try:
+            if k in LATENCY_RANGES:
+                lat[k] = check_delay_range(v[0] if isinstance(v, list | tuple) and len(v) == 1 else v, k)
+            else:
+                scalar[k] = convert(k, v)
+        except ValueError as e:
+            out.append(str(e))
+    # the bridge's checks, on the config with each latency at its range's top
+    cfg = dataclasses.replace(BridgeConfig(), **scalar, **{k: r[1] for k, r in lat.items()})
+    limits = env or EnvLimits(act_dim=0, low=(), high=(), dt=None, mujoco=True)
+    out += [p for p in problems(cfg, limits) if env is not None or "safe_action" not in p]
+    if out:
+        raise ValueError("; ".join(out))
+    base = BridgeConfig()
+    d: dict = {}
+    for k in TRAIN_PERTURBATIONS:
+        if k in lat and lat[k] != (0, 0):
+            d[k] = list(lat[k])
+        elif k in scalar and scalar[k] != getattr(base, k):
+            d[k] = list(scalar[k]) if isinstance(scalar[k], tuple) else scalar[k]
+    return d
+
+
+def core_settings(perturbations: dict) -> dict:
+    """sim_bridge.core.SimCore's keyword arguments for training's perturbations (check_train_perturbations' form)."""
+    from .perturb import DynamicsRanges
+
+    p = perturbations
+    return {"action_noise": float(p.get("action_noise", 0.0)), "obs_noise": float(p.get("obs_noise", 0.0)),
+            "obs_latency_steps": tuple(p.get("obs_latency_steps", (0, 0))),
+            "action_latency_steps": tuple(p.get("action_latency_steps", (0, 0))),
+            "drop_prob": float(p.get("drop_prob", 0.0)), "perturb_seed": int(p.get("perturb_seed", 0)),
+            "dynamics": DynamicsRanges(*(tuple(p.get(k, (1.0, 1.0))) for k in ("mass_scale", "friction_scale",
+                                                                                 "gear_scale")))}
+
+
+def outside_training(cfg: BridgeConfig, trained: dict | None, dt: float | None) -> list[str]:
+    """Where a bridge run's perturbations lie outside what a policy was trained for (its card's
+    `train_perturbations`, None or {}: none), one phrase each; [] when they all lie within.
+
+    A latency is compared in whole steps (the *_ms added), a range by its ends, a noise sigma or drop
+    probability by its value; perturb_seed is not a perturbation, and period_jitter has no training
+    counterpart: any jitter lies outside.
+    """
+    t = trained or {}
+    out = []
+    obs_k, act_k = effective_latency(cfg, dt)
+    for name, k in (("obs_latency_steps", obs_k), ("action_latency_steps", act_k)):
+        lo, hi = t.get(name, (0, 0))
+        if not lo <= k <= hi:
+            out.append(f"{name.replace('_steps', '')} {k} steps (trained: {lo}-{hi})")
+    for name in ("action_noise", "obs_noise", "drop_prob"):
+        v, top = getattr(cfg, name), float(t.get(name, 0.0))
+        if v > top:
+            out.append(f"{name} {v:g} (trained: {top:g})")
+    for name in ("mass_scale", "friction_scale", "gear_scale"):
+        lo, hi = getattr(cfg, name)
+        tlo, thi = t.get(name, (1.0, 1.0))
+        if lo < tlo or hi > thi:
+            out.append(f"{name} [{lo:g}, {hi:g}] (trained: [{tlo:g}, {thi:g}])")
+    if cfg.period_jitter > 0:
+        out.append(f"period_jitter {cfg.period_jitter:g} (trained: none; training has no wall clock)")
+    return out
 
 
 def changed(cfg: BridgeConfig, base: BridgeConfig | None = None) -> dict:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 # Stream ids beside noise.ACTION_STREAM (1) and noise.OBS_STREAM (2).
-DYNAMICS_STREAM, DROP_STREAM, JITTER_STREAM = 3, 4, 5
+DYNAMICS_STREAM, DROP_STREAM, JITTER_STREAM, LATENCY_STREAM = 3, 4, 5, 6
 
 Range = tuple[float, float]
 NOMINAL: Range = (1.0, 1.0)
@@ -79,6 +79,30 @@ class DelayLine:
             return item
         self._q.append(item)
         return self._q.popleft()
+
+
+StepRange = tuple[int, int]
+
+
+def check_delay_range(value, name: str) -> StepRange:
+    """A latency as `[lo, hi]` whole steps (0 <= lo <= hi), or one number k for `[k, k]`; ValueError otherwise."""
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        value = (value, value)
+    try:
+        lo, hi = value
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number of steps or a range [lo, hi], got {value!r}") from None
+    lo, hi = check_delay(lo, name), check_delay(hi, name)
+    if hi < lo:
+        raise ValueError(f"{name} range [{lo}, {hi}] has hi < lo; give [lo, hi] with lo <= hi")
+    return lo, hi
+
+
+def draw_latency(obs: StepRange, action: StepRange, rng: np.random.Generator) -> tuple[int, int]:
+    """One episode's (observation, action) latency, each uniform over the whole steps of its range
+    (always two draws, to keep the stream aligned whatever the ranges)."""
+    u = rng.random(2)
+    return obs[0] + int(u[0] * (obs[1] - obs[0] + 1)), action[0] + int(u[1] * (action[1] - action[0] + 1))
 
 
 def check_delay(k, name: str) -> int:

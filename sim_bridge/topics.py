@@ -26,6 +26,9 @@ from dataclasses import dataclass
 CLOCK = "/clock"
 JOINT_STATES = "/joint_states"
 OBSERVATION = "/qmlp/observation"
+EPISODE_START = "episode_start"
+"""header.frame_id of an episode's first published observation on /qmlp/observation (empty on the others):
+where a policy with an observation history (policies.history) starts its history again"""
 ACTION = "/qmlp/action"
 STEP = "/qmlp/step"
 SIM_STATE = "/qmlp/sim_state"

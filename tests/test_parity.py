@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 
+import numpy as np
 import pytest
 
 from qmlp_ros.bag.analysis import read_records
@@ -68,6 +69,37 @@ def test_parity_lockstep_equals_eval(ros_domain, tmp_path, env, kind):
         assert (d.episode, d.step, d.what) == (0, 0, "observation"), d.describe()
     finally:
         noisy.close()
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(150)
+def test_parity_with_an_observation_history(ros_domain, tmp_path):
+    """A history-3 Q-MLP: the policy node keeps the history per episode (restarted at each episode's first
+    observation) exactly as `qmlp eval` does, so the ROS loop gives the same episodes."""
+    env = "HalfCheetah-v5"
+    pol = random_policy(tmp_path / "h3.safetensors", env, "qmlp", seed=5, obs_history=3)
+    rep = check_parity(ParityConfig(str(pol), env, episodes=3, seed=11, max_episode_steps=STEPS[env],
+                                    bag=str(tmp_path / "bag")))
+    assert rep.ok, rep.render()
+    assert rep.first_difference is None
+    assert rep.ros_returns == pytest.approx(rep.eval_returns, abs=1e-9)
+    # what the node and qmlp eval feed the actor: [o_t, o_t-1, o_t-2, a_t-1, a_t-2], the first observation
+    # repeated and zero actions at an episode's start (the same weights without the history act otherwise)
+    from policies.policy_file import load_policy
+
+    loaded = load_policy(pol)
+    actor, policy = loaded.numpy_actor(), loaded.policy()
+    core = SimCore(env, env_kwargs={"max_episode_steps": STEPS[env]})
+    try:
+        o0 = core.reset(seed=11)
+        a0 = policy(o0)
+        assert np.array_equal(a0, actor(np.concatenate([o0, o0, o0, np.zeros(12)]).astype(np.float32)))
+        o1 = core.step(a0).obs
+        a1 = policy(o1)
+        assert np.array_equal(a1, actor(np.concatenate([o1, o0, o0, a0, np.zeros(6)]).astype(np.float32)))
+        assert not np.array_equal(a1, actor(np.concatenate([o1, o1, o1, np.zeros(12)]).astype(np.float32)))
+    finally:
+        core.close()
 
 
 def pol_actor(path):

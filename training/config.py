@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import types
 import typing
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 
 
 @dataclass(frozen=True)
@@ -72,20 +72,26 @@ class TrainConfig:
     """write a resumable training state at the first episode end after every this many steps"""
     threads: int = 1
     """torch intra-op threads: 1 suits runs two at a time on 2 cores; 2 makes a lone run on an otherwise idle 2-core machine ~1.4x faster (benchmarks/README.md)"""
+    obs_history: int = 1
+    """K: the actor and the critics see the last K observations and the last K - 1 actions (policies.history), which lets a policy act under delay; 1 = the observation alone"""
+    perturbations: dict = field(default_factory=dict)
+    """the training env's perturbations, sim_bridge.params.TRAIN_PERTURBATIONS names (the bridge's settings; latencies also [lo, hi], drawn per episode): experience is collected under them and every evaluation runs once nominal and once under them. `qmlp train` sets it from its perturbation flags"""
 
     def resolved(self) -> TrainConfig:
         """The config with algorithm-dependent defaults filled in."""
         ls = self.learning_starts
         if ls is None:
             ls = self.start_steps if self.algo == "td3" else self.batch_size
-        return replace(self, learning_starts=ls)
+        from sim_bridge.params import check_train_perturbations
+
+        return replace(self, learning_starts=ls, perturbations=check_train_perturbations(self.perturbations))
 
     def check(self) -> TrainConfig:
         """Raise ValueError naming the first bad value; returns self."""
         if self.algo not in ("td3", "sac"):
             raise ValueError(f"--algo must be td3 or sac, got {self.algo!r}")
         for name in ("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes", "checkpoint_every",
-                     "updates_per_step", "policy_delay", "threads", "hidden", "critic_hidden"):
+                     "updates_per_step", "policy_delay", "threads", "hidden", "critic_hidden", "obs_history"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         for name in ("start_steps",):
@@ -95,7 +101,20 @@ class TrainConfig:
             raise ValueError(f"--tau must be in (0, 1], got {self.tau}")
         if not 0 <= self.gamma <= 1:
             raise ValueError(f"--gamma must be in [0, 1], got {self.gamma}")
+        from sim_bridge.params import check_train_perturbations
+
+        check_train_perturbations(self.perturbations)  # ValueError in the flags' names (qmlp train rewrites them)
         return self
+
+    def to_json_dict(self) -> dict:
+        """The config as config.json holds it: obs_history and perturbations only where they are set, so a
+        run without them writes the config.json it wrote before they existed."""
+        d = asdict(self)
+        if self.obs_history == 1:
+            d.pop("obs_history")
+        if not self.perturbations:
+            d.pop("perturbations")
+        return d
 
 
 def preset_settings(preset: str | None, env: str, algo: str, actor: str) -> dict:
@@ -119,6 +138,11 @@ def typed_settings(values: dict) -> dict:
     hints = typing.get_type_hints(TrainConfig)
     out = {}
     for name, v in values.items():
+        if name == "perturbations":  # a mapping of the bridge's settings, checked by TrainConfig.check
+            if v is not None and not isinstance(v, dict):
+                raise ValueError(f"perturbations: expected a mapping of perturbation settings, got {v!r}")
+            out[name] = None if v is None else dict(v)
+            continue
         tp = hints[name]
         if typing.get_origin(tp) in (typing.Union, types.UnionType):  # X | None
             tp = next(a for a in typing.get_args(tp) if a is not type(None))

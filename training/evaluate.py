@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from policies.history import reset_policy
 from sim_bridge.core import SimCore, episode_seed
 
 
@@ -50,13 +51,19 @@ class EvalResult:
 
 
 def run_episodes(act: Callable[[np.ndarray], np.ndarray], core: SimCore, episodes: int, seed: int) -> EvalResult:
-    """Run `episodes` episodes of `act` (obs -> action) on `core`, episode i seeded seed + i."""
+    """Run `episodes` episodes of `act` (obs -> action) on `core`, episode i seeded seed + i.
+
+    A policy with an observation history (policies.history.HistoryActor) is reset at each
+    episode's start; under drops a lost observation is not shown to it (the step holds the
+    last action), as the policy node never receives one.
+    """
     out = []
     for i in range(episodes):
         s = episode_seed(seed, i)
         obs = core.reset(seed=s)
+        reset_policy(act)
         while True:
-            r = core.step(act(obs))
+            r = core.step(None if core.obs_dropped else act(obs))
             obs = r.obs
             if r.terminated or r.truncated:
                 break
@@ -65,10 +72,20 @@ def run_episodes(act: Callable[[np.ndarray], np.ndarray], core: SimCore, episode
 
 
 def evaluate(act, env_id: str, episodes: int = 10, seed: int = 0, action_noise: float = 0.0,
-             obs_noise: float = 0.0, core: SimCore | None = None) -> EvalResult:
-    """Deterministic evaluation of `act` on `env_id` (a fresh core unless one is passed)."""
+             obs_noise: float = 0.0, core: SimCore | None = None, perturbations: dict | None = None) -> EvalResult:
+    """Deterministic evaluation of `act` on `env_id` (a fresh core unless one is passed).
+
+    `perturbations`: training's form (sim_bridge.params.check_train_perturbations, e.g. a card's
+    `train_perturbations`), on top of which action_noise and obs_noise, when given, are set.
+    """
     own = core is None
-    core = core or SimCore(env_id, action_noise=action_noise, obs_noise=obs_noise, seed=seed)
+    if core is None:
+        from sim_bridge.params import check_train_perturbations, core_settings
+
+        kw = core_settings(check_train_perturbations(dict(perturbations or {})))
+        kw["action_noise"] = action_noise or kw["action_noise"]
+        kw["obs_noise"] = obs_noise or kw["obs_noise"]
+        core = SimCore(env_id, seed=seed, **kw)
     try:
         return run_episodes(act, core, episodes, seed)
     finally:
@@ -77,8 +94,10 @@ def evaluate(act, env_id: str, episodes: int = 10, seed: int = 0, action_noise: 
 
 
 def evaluate_policy_file(path: str | Path, env_id: str | None = None, episodes: int = 10, seed: int = 0,
-                         action_noise: float = 0.0, obs_noise: float = 0.0) -> EvalResult:
-    """Evaluate a policy file on `env_id` (default: the env on its card), with the paper's noise.
+                         action_noise: float = 0.0, obs_noise: float = 0.0,
+                         perturbations: dict | None = None) -> EvalResult:
+    """Evaluate a policy file on `env_id` (default: the env on its card), with the paper's noise
+    (and `perturbations` as `evaluate` takes them); with its observation history, if it has one.
 
     Raises PolicyFileError for a bad file or one whose dims do not fit the env, EnvError for
     an env that cannot be made, ValueError for a negative noise sigma.
@@ -92,4 +111,5 @@ def evaluate_policy_file(path: str | Path, env_id: str | None = None, episodes: 
         raise PolicyFileError(path, "its card names no env; pass one (--env ID)")
     info = env_info(env_id)
     policy = load_policy(path, obs_dim=info.obs_dim, act_dim=info.act_dim, env_id=env_id)
-    return evaluate(policy.numpy_actor(), env_id, episodes, seed, action_noise=action_noise, obs_noise=obs_noise)
+    return evaluate(policy.policy(), env_id, episodes, seed, action_noise=action_noise, obs_noise=obs_noise,
+                    perturbations=perturbations)

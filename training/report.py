@@ -70,11 +70,15 @@ class Report:
     plots: list[Path] = field(default_factory=list)
 
 
-def seed_curves(runs: list[Run]) -> tuple[dict[GroupKey, SeedCurve], list[str]]:
-    """The seed-mean curve of each (env, algo, actor) group, and notes on anything uneven."""
+def seed_curves(runs: list[Run], evaluation: str = "nominal") -> tuple[dict[GroupKey, SeedCurve], list[str]]:
+    """The seed-mean curve of each (env, algo, actor) group, and notes on anything uneven.
+
+    `evaluation`: "nominal" (progress.csv's eval_mean_return), or "perturbed" (the evaluation under the
+    training perturbations, runs trained with them).
+    """
     curves, notes = {}, []
     for key, rs in group_runs(runs).items():
-        c = seed_mean_curve([r.curve() for r in rs])
+        c = seed_mean_curve([r.curve(evaluation) for r in rs])
         curves[key] = c
         name = "/".join(key)
         if len(c.dropped):
@@ -118,9 +122,13 @@ def _seed_bests(c: SeedCurve, budget: int, k: int) -> float:
     return mean_of_seed_bests(table)
 
 
-def build_report(runs: list[Run], *, table_smooth: int = 1) -> Report:
-    curves, notes = seed_curves(runs)
+def build_report(runs: list[Run], *, table_smooth: int = 1, evaluation: str = "nominal") -> Report:
+    """The report on the `evaluation` curves: nominal, or perturbed (under each run's training perturbations)."""
+    curves, notes = seed_curves(runs, evaluation)
     rows, more = compare(curves, table_smooth)
+    if evaluation != "nominal":
+        notes.insert(0, f"every figure is of the {evaluation} evaluation (progress.csv's {evaluation}_* columns: "
+                        "under each run's training perturbations)")
     return Report(curves, rows, notes + more)
 
 

@@ -27,6 +27,10 @@ def run_dir_name(env: str, algo: str, actor: str, seed: int) -> str:
     return f"{env}-{algo}-{actor}-s{seed}"
 
 
+EVALUATIONS = {"nominal": "eval_mean_return", "perturbed": "perturbed_mean_return"}
+"""progress.csv's evaluations: nominal, and under the training perturbations (runs that have them)"""
+
+
 class RunDirError(ValueError):
     """A directory that is not a usable run; the message names it and says what to do."""
 
@@ -50,17 +54,24 @@ class Run:
         """The run's directory name by the convention (run_dir_name), whatever its directory is called."""
         return run_dir_name(*self.key, self.seed)
 
-    def curve(self) -> Curve:
-        """The run's evaluation curve from progress.csv (rows so far, for a running run)."""
+    def curve(self, evaluation: str = "nominal") -> Curve:
+        """The run's evaluation curve from progress.csv (rows so far, for a running run): `nominal` (the
+        eval_* columns) or `perturbed` (under the run's training perturbations: perturbed_*)."""
         from .progress import read_progress
 
+        if evaluation not in EVALUATIONS:
+            raise ValueError(f"evaluation must be one of {', '.join(EVALUATIONS)}, got {evaluation!r}")
         p = self.path / "progress.csv"
         if not p.is_file():
             raise RunDirError(f"{self.path}: no progress.csv; the run has not evaluated yet")
         rows = read_progress(p)
         if not rows:
             raise RunDirError(f"{p}: no evaluations yet")
-        return Curve(np.array([int(r["step"]) for r in rows]), np.array([r["eval_mean_return"] for r in rows]))
+        column = EVALUATIONS[evaluation]
+        if column not in rows[0]:
+            raise RunDirError(f"{p}: no {column} column; the run was trained without perturbations "
+                              "(its only evaluation is the nominal one)")
+        return Curve(np.array([int(r["step"]) for r in rows]), np.array([r[column] for r in rows]))
 
 
 def load_run(path: str | Path) -> Run:

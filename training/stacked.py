@@ -32,7 +32,7 @@ from .optim import Adam, FlatParams
 class StackedActor:
     def __init__(self, spec: ActorSpec, K: int, action_low, action_high) -> None:
         self.spec, self.K = spec, K
-        N, n_h, act, n_f = spec.obs_dim, spec.hidden, spec.act_dim, spec.n_f
+        N, n_h, act, n_f = spec.input_dim, spec.hidden, spec.act_dim, spec.n_f
         self.heads = spec.heads
         H = len(self.heads) * act
         self.quad, self.lin = has_quadratic(spec.kind), has_linear(spec.kind)
@@ -211,18 +211,19 @@ class StackedAgent:
         self.cfg, self.spec, self.gens = cfg, spec, list(generators)
         self.K = K = len(self.gens)
         self.actor = StackedActor(spec, K, low, high)
-        self.critic = StackedCritics(spec.obs_dim, spec.act_dim, cfg.critic_hidden, 2 * K)
+        # the critics see what the actor sees (with an observation history, the history)
+        self.critic = StackedCritics(spec.input_dim, spec.act_dim, cfg.critic_hidden, 2 * K)
         for k in range(K):
             if seeds is not None:
                 torch.manual_seed(seeds[k])
             self.actor.set_member(k, make_actor(spec, low, high, cfg.init).state_dict())
             for j in range(2):
-                self.critic.set_member(2 * k + j, critic_init(spec.obs_dim, spec.act_dim, cfg.critic_hidden,
+                self.critic.set_member(2 * k + j, critic_init(spec.input_dim, spec.act_dim, cfg.critic_hidden,
                                                               self.critic_init))
         self.critic_target = self.critic.flat.clone()
         self.actor_opt = Adam(self.actor.flat, cfg.actor_lr)
         self.critic_opt = Adam(self.critic.flat, cfg.critic_lr)
-        self.obs_dim, self.act_dim = spec.obs_dim, spec.act_dim
+        self.obs_dim, self.act_dim = spec.input_dim, spec.act_dim
         self.updates = 0
         self._for_losses: dict = {}
         """what the last update leaves for `losses()` (computed only when asked: evaluations)"""

@@ -16,6 +16,15 @@ Each seed's run directory holds:
     last.safetensors  the actor at the last checkpoint and at the end
     checkpoint/       the full training state (see training.checkpoint)
 
+Experience is collected in a sim_bridge SimCore with the run's perturbations (cfg.perturbations:
+noise, latency, drops, dynamics, as the bridge applies them; latencies and dynamics drawn per
+episode at reset). Its env is seeded once, from the run's seed; each training episode's
+perturbation streams are seeded from (seed, episode index), `train_streams_seed`, so a resumed
+run draws what an uninterrupted one draws. With perturbations, each evaluation runs twice: nominal
+(progress.csv's eval_* columns, the paper's, which also choose best.safetensors) and under the
+training perturbations (perturbed_* columns, seeds s + 20_000 + i). With `obs_history` K > 1 the
+actor and the critics see policies.history's input (the last K observations, K - 1 actions sent).
+
 Same seed, same machine: the same progress.csv (but for the wall-time columns), killed
 and resumed or not. Checkpoints are taken per seed, at that seed's first episode end after
 every `checkpoint_every` steps (so no env state need be saved mid-episode), in one format
@@ -47,10 +56,11 @@ import numpy as np
 import torch
 
 from policies.arch import ActorSpec
+from policies.history import ObsHistory, with_history
 from policies.numpy_actor import NumpyActor
 from policies.policy_file import PolicyCard, save_policy
 from sim_bridge.core import SimCore
-from sim_bridge.envs import info_of, make_env
+from sim_bridge.params import core_settings
 
 from .buffer import ReplayBuffer
 from .checkpoint import load_checkpoint, save_checkpoint
@@ -61,10 +71,18 @@ from .runs import run_dir_name
 
 EVAL_SEED_OFFSET = 10_000
 """evaluation episodes of a run seeded s use seeds s + 10_000 + i: apart from training's"""
+PERTURBED_EVAL_SEED_OFFSET = 20_000
+"""evaluation episodes under the training perturbations use seeds s + 20_000 + i"""
+
+
+def train_streams_seed(seed: int, episode: int) -> int:
+    """The seed of training episode `episode`'s perturbation streams in a run seeded `seed`."""
+    return (int(seed) + 1) * 1_000_000 + int(episode)
 
 
 def actor_spec(cfg: TrainConfig, obs_dim: int, act_dim: int) -> ActorSpec:
-    return ActorSpec.build(cfg.actor, obs_dim, act_dim, cfg.hidden, kappa=cfg.kappa, n_f=cfg.n_f, algo=cfg.algo)
+    return ActorSpec.build(cfg.actor, obs_dim, act_dim, cfg.hidden, kappa=cfg.kappa, n_f=cfg.n_f, algo=cfg.algo,
+                           obs_history=cfg.obs_history)
 
 
 def make_agent(cfg: TrainConfig, spec: ActorSpec, low, high, generators: list[torch.Generator],
@@ -114,8 +132,10 @@ class SeedRun:
     cfg: TrainConfig
     """the run's config, with this seed"""
     run_dir: Path
-    env: Any
-    """the training env (gymnasium)"""
+    core: SimCore
+    """the training env, with the run's perturbations"""
+    history: ObsHistory
+    """what the actor sees (the observation itself when obs_history is 1)"""
     rng: np.random.Generator
     gen: torch.Generator
     progress: ProgressLog = field(init=False)
@@ -158,21 +178,26 @@ class Trainer:
         self.progress_bar = (not self.batch and sys.stderr.isatty()) if progress_bar is None else progress_bar
         torch.set_num_threads(cfg.threads)
         self.runs: list[SeedRun] = []
+        perturb = core_settings(cfg.perturbations)
         for s, d in zip(self.seeds, dirs, strict=True):
+            core = SimCore(cfg.env, seed=s, **perturb)  # ValueError for perturbations the env cannot take
             d.mkdir(parents=True, exist_ok=True)
-            self.runs.append(SeedRun(dataclasses.replace(cfg, seed=s), d, make_env(cfg.env),
+            mid = (np.asarray(core.info.action_low) + np.asarray(core.info.action_high)) / 2
+            self.runs.append(SeedRun(dataclasses.replace(cfg, seed=s), d, core,
+                                     ObsHistory(core.info.obs_dim, core.info.act_dim, cfg.obs_history, mid),
                                      np.random.default_rng(s), torch.Generator().manual_seed(s)))
-        self.info = info_of(self.runs[0].env, cfg.env)
+        self.info = self.runs[0].core.info
         self.spec = actor_spec(cfg, self.info.obs_dim, self.info.act_dim)
         self.low = np.asarray(self.info.action_low, np.float32)
         self.high = np.asarray(self.info.action_high, np.float32)
         gens = [r.gen for r in self.runs]
         self.agent = make_agent(cfg, self.spec, self.low, self.high, gens, self.seeds)
-        self.buffer = ReplayBuffer(self.info.obs_dim, self.info.act_dim, cfg.buffer_size, gens)
+        self.buffer = ReplayBuffer(self.spec.input_dim, self.info.act_dim, cfg.buffer_size, gens)
         self.eval_core = SimCore(cfg.env)
+        self.perturbed_core = SimCore(cfg.env, **perturb) if cfg.perturbations else None
         self.t = 0
-        self._evaluated: tuple[int, list[EvalResult]] | None = None
-        """(agent.updates, results) of the last evaluation: unchanged actors need no second one"""
+        self._evaluated: tuple[int, list[EvalResult], list[EvalResult | None]] | None = None
+        """(agent.updates, nominal results, perturbed results) of the last evaluation: unchanged actors need no second one"""
 
     # --- the run --------------------------------------------------------------------
     def run(self) -> list[dict]:
@@ -182,14 +207,14 @@ class Trainer:
         assert learning_starts is not None, "a resolved config sets learning_starts"
         states = [load_checkpoint(r.run_dir) for r in self.runs]
         resumed = any(s is not None for s in states)
-        obs = np.zeros((K, self.info.obs_dim), np.float32)
+        obs = np.zeros((K, self.spec.input_dim), np.float32)
         if resumed:
             obs = self._restore(states)
         else:
             for k, r in enumerate(self.runs):
-                (r.run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(r.cfg), indent=2))
-                r.progress = ProgressLog(r.run_dir / "progress.csv")
-                obs[k] = r.env.reset(seed=r.cfg.seed)[0]
+                (r.run_dir / "config.json").write_text(json.dumps(r.cfg.to_json_dict(), indent=2))
+                r.progress = ProgressLog(r.run_dir / "progress.csv", perturbed=self.perturbed_core is not None)
+                obs[k] = r.history.start(r.core.reset(seed=r.cfg.seed, streams_seed=train_streams_seed(r.cfg.seed, 0)))
         from torch.utils.tensorboard import SummaryWriter
 
         for r in self.runs:
@@ -200,7 +225,7 @@ class Trainer:
         if self.t == 0 and self.runs[0].progress.rows == 0:
             self._evaluate()
         bar = self._bar()
-        envs, rngs = [r.env for r in self.runs], [r.rng for r in self.runs]
+        cores, rngs = [r.core for r in self.runs], [r.rng for r in self.runs]
         action = np.zeros((K, self.info.act_dim), np.float32)
         reward = np.zeros(K, np.float32)
         terminated = np.zeros(K, bool)
@@ -214,11 +239,14 @@ class Trainer:
                 else:
                     action = self.agent.act(obs, rngs)
                 ends = []
-                for k, env in enumerate(envs):
-                    o, rew, term, trunc, _ = env.step(action[k])
-                    next_obs[k], reward[k], terminated[k] = o, rew, term
-                    self.runs[k].ep_ret += float(rew)
-                    if term or trunc:
+                for k, core in enumerate(cores):
+                    if core.obs_dropped:  # the step applies the held action: that is the one stored and recorded
+                        action[k] = core.held_action
+                    res = core.step(action[k], checked=True)
+                    next_obs[k] = self.runs[k].history.step(action[k], res.obs)
+                    reward[k], terminated[k] = res.reward, res.terminated
+                    self.runs[k].ep_ret += res.reward
+                    if res.terminated or res.truncated:
                         ends.append(k)
                 # time-limit truncation is not termination: only `terminated` cuts the bootstrap
                 self.buffer.add(obs, action, reward, next_obs, terminated)
@@ -243,7 +271,7 @@ class Trainer:
                     if self.t >= r.next_ckpt or self.t >= cfg.steps:
                         self._checkpoint(k)
                         r.next_ckpt = (self.t // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-                    obs[k] = r.env.reset()[0]
+                    obs[k] = r.history.start(r.core.reset(streams_seed=train_streams_seed(r.cfg.seed, r.episodes)))
                     r.ep_ret = 0.0
         finally:
             if bar is not None:
@@ -262,12 +290,16 @@ class Trainer:
     def _evaluate(self) -> None:
         cfg = self.cfg
         if self._evaluated is not None and self._evaluated[0] == self.agent.updates:
-            results = self._evaluated[1]  # no update since the last evaluation: the same actors, the same episodes
+            # no update since the last evaluation: the same actors, the same episodes
+            results, perturbed = self._evaluated[1], self._evaluated[2]
         else:
-            results = [evaluate(numpy_actor_of(self.agent, k), cfg.env, cfg.eval_episodes,
-                                seed=r.cfg.seed + EVAL_SEED_OFFSET, core=self.eval_core)
-                       for k, r in enumerate(self.runs)]
-            self._evaluated = (self.agent.updates, results)
+            policies = [self._policy(k) for k in range(self.K)]
+            results = [evaluate(policies[k], cfg.env, cfg.eval_episodes, seed=r.cfg.seed + EVAL_SEED_OFFSET,
+                                core=self.eval_core) for k, r in enumerate(self.runs)]
+            perturbed = [None if self.perturbed_core is None else
+                         evaluate(policies[k], cfg.env, cfg.eval_episodes, seed=r.cfg.seed + PERTURBED_EVAL_SEED_OFFSET,
+                                  core=self.perturbed_core) for k, r in enumerate(self.runs)]
+            self._evaluated = (self.agent.updates, results, perturbed)
         now = time.perf_counter()
         t0, w0 = self._mark
         sps = (self.t - t0) / (now - w0) if self.t > t0 else 0.0  # env steps per second of each seed
@@ -276,7 +308,8 @@ class Trainer:
         for k, (r, res) in enumerate(zip(self.runs, results, strict=True)):
             r.last_eval = record_evaluation(
                 r.progress, r.tb, self.t, res, episodes=r.episodes, updates=self.agent.updates,
-                wall_s=now - self.t_start_wall, steps_per_s=sps, losses={n: v[k] for n, v in losses.items()})
+                wall_s=now - self.t_start_wall, steps_per_s=sps, losses={n: v[k] for n, v in losses.items()},
+                perturbed=perturbed[k])
             if res.mean > r.best_return:
                 r.best_return = res.mean
                 self._save_actor(k, "best.safetensors", res.mean)
@@ -285,9 +318,14 @@ class Trainer:
             self.log(f"step {self.t:>9,}  eval {returns}  {sps:6.1f} steps/s per seed, {sps * self.K:7.1f} in all",
                      flush=True)
         elif not self.progress_bar:
-            res, r = results[0], self.runs[0]
-            self.log(f"step {self.t:>9,}  eval {res.mean:9.1f} +- {res.std:7.1f}  len {res.mean_length:6.1f}  "
+            res, r, p = results[0], self.runs[0], perturbed[0]
+            under = "" if p is None else f"  perturbed {p.mean:9.1f}"
+            self.log(f"step {self.t:>9,}  eval {res.mean:9.1f} +- {res.std:7.1f}  len {res.mean_length:6.1f}{under}  "
                      f"{sps:6.1f} steps/s  best {r.best_return:9.1f}", flush=True)
+
+    def _policy(self, k: int):
+        """Seed k's actor as evaluation runs it: observation -> action, with the observation history."""
+        return with_history(numpy_actor_of(self.agent, k), self.spec, self.info.action_low, self.info.action_high)
 
     def _postfix(self) -> str:
         e = self.runs[0].last_eval
@@ -304,7 +342,8 @@ class Trainer:
     def _save_actor(self, k: int, name: str, eval_return: float | None) -> None:
         r = self.runs[k]
         card = PolicyCard(self.cfg.env, self.spec, self.info.action_low, self.info.action_high, init=self.cfg.init,
-                          train_steps=self.t, seed=r.cfg.seed, eval_return=eval_return)
+                          train_steps=self.t, seed=r.cfg.seed, eval_return=eval_return,
+                          train_perturbations=dict(self.cfg.perturbations))
         save_policy(r.run_dir / name, card, self.agent.actor_state_dict(k))
 
     def _checkpoint(self, k: int) -> None:
@@ -316,7 +355,7 @@ class Trainer:
             "progress_rows": r.progress.rows, "last_eval": r.last_eval,
             "wall": time.perf_counter() - self.t_start_wall, "buffer_total": self.buffer.total,
             "agent": self.agent.state_dict(k), "torch_gen": r.gen.get_state(),
-            "rng": r.rng.bit_generator.state, "env_rng": r.env.unwrapped.np_random.bit_generator.state,
+            "rng": r.rng.bit_generator.state, "env_rng": r.core.env.unwrapped.np_random.bit_generator.state,
             "config": dataclasses.asdict(r.cfg),
         }
         save_checkpoint(r.run_dir, state, self.t)
@@ -334,17 +373,18 @@ class Trainer:
                              "from one common step. Resume each seed alone with qmlp train --resume DIR")
         have = [s for s in states if s is not None]  # all of them (one common step, and not "none")
         self.t = int(have[0]["t"])
-        obs = np.zeros((self.K, self.info.obs_dim), np.float32)
+        obs = np.zeros((self.K, self.spec.input_dim), np.float32)
         for k, (r, st) in enumerate(zip(self.runs, have, strict=True)):
             r.episodes, r.best_return, r.last_eval = int(st["episodes"]), float(st["best_return"]), st["last_eval"]
             r.wall_offset = float(st["wall"])
             self.agent.load_state_dict(st["agent"], k)
             r.gen.set_state(st["torch_gen"])
             r.rng.bit_generator.state = st["rng"]
-            r.progress = ProgressLog(r.run_dir / "progress.csv", keep_rows=int(st["progress_rows"]))
-            r.env.reset(seed=r.cfg.seed)  # make the env usable, then put its RNG where it was
-            r.env.unwrapped.np_random.bit_generator.state = st["env_rng"]
-            obs[k] = r.env.reset()[0]
+            r.progress = ProgressLog(r.run_dir / "progress.csv", keep_rows=int(st["progress_rows"]),
+                                     perturbed=self.perturbed_core is not None)
+            r.core.reset(seed=r.cfg.seed)  # make the env usable, then put its RNG where it was
+            r.core.env.unwrapped.np_random.bit_generator.state = st["env_rng"]
+            obs[k] = r.history.start(r.core.reset(streams_seed=train_streams_seed(r.cfg.seed, r.episodes)))
             r.ckpt_step = self.t
         self.buffer.load([r.run_dir / "checkpoint" / "buffer" for r in self.runs], int(have[0]["buffer_total"]))
         if self.batch:

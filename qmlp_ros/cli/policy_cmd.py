@@ -37,6 +37,7 @@ def run_info(args: argparse.Namespace) -> int:
         d["layout"] = layout.to_dict() if layout else None
         d["layout_source"] = where  # "card", "env id" (a file from before layouts) or None
         d["layout_problem"] = problem
+        d["obs_history"] = c.obs_history
         print_json(d)
         return 0
     from policies.arch import total_parameters
@@ -52,6 +53,9 @@ def run_info(args: argparse.Namespace) -> int:
         ("action bounds", f"[{min(c.action_low):g}, {max(c.action_high):g}]"
          + ("" if len(set(c.action_low)) == 1 and len(set(c.action_high)) == 1 else " (per-dim, see --json)")),
         ("training", f"{c.train_steps:,} steps, seed {c.seed}"),
+        ("trained under", _perturbations(c.train_perturbations)),
+        ("obs history", f"{c.obs_history}: the last {c.obs_history} observations and {c.obs_history - 1} actions "
+                        f"({s.input_dim} inputs)" if c.obs_history > 1 else "1 (the observation alone)"),
         ("eval return", "-" if c.eval_return is None else f"{c.eval_return:.1f}"),
         ("versions", ", ".join(f"{k} {v}" for k, v in sorted(c.versions.items()))),
         ("created", c.created),
@@ -71,6 +75,18 @@ def run_info(args: argparse.Namespace) -> int:
         for i, a in enumerate(layout.action):
             print(f"  {i:>3}  {a.joint}  gear {a.gear:g}")
     return 0
+
+
+def _perturbations(p: dict | None) -> str:
+    """A card's train_perturbations in one line: 'none', 'not recorded', or name value pairs."""
+    if p is None:
+        return "not recorded (a file from before training had perturbations: none)"
+    if not p:
+        return "no perturbations (nominal env)"
+
+    def show(v) -> str:
+        return f"{v[0]:g}-{v[1]:g}" if isinstance(v, list) else f"{v:g}"
+    return ", ".join(f"{k} {show(v)}" for k, v in p.items())
 
 
 def _layout(card):

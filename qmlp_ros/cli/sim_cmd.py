@@ -124,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
     bad = problems(bridge, EnvLimits.of(info))
     if bad:
         raise CLIError(as_flags("; ".join(bad)))
+    warn_untrained(bridge, pol.card, info.dt)
     bag = None if args.no_record else (args.bag or default_bag_dir(args.env, policy))
     if bag and os.path.exists(bag) and os.listdir(bag):
         raise CLIError(f"bag directory {bag} exists and is not empty; choose another --bag")
@@ -150,6 +151,18 @@ def run(args: argparse.Namespace) -> int:
     else:
         _summary(res)
     return 0 if res.ok else 1
+
+
+def warn_untrained(bridge, card, dt: float | None) -> list[str]:
+    """Warn on stderr where the run's perturbations lie outside what the policy was trained for (its card's
+    train_perturbations, sim_bridge.params.outside_training); returns the phrases (empty: no warning)."""
+    from sim_bridge.params import outside_training
+
+    out = outside_training(bridge, card.train_perturbations, dt)
+    if out:
+        print(f"qmlp sim: warning: this run's perturbations lie outside what the policy was trained for: "
+              f"{'; '.join(out)} (qmlp policy info shows its training)", file=sys.stderr, flush=True)
+    return out
 
 
 def bag_space(args: argparse.Namespace, bag: str | None, episodes: int, steps_per_episode: int) -> dict:

@@ -1,4 +1,14 @@
-"""`qmlp train`: TD3 or SAC with any actor of the family, the paper's protocol by default."""
+"""`qmlp train`: TD3 or SAC with any actor of the family, the paper's protocol by default.
+
+Training for the loop you deploy into: the perturbation flags are the bridge's own settings
+(sim_bridge.params.BridgeConfig, as `qmlp sim` takes them), applied to the training env by the
+same sim_bridge core; the latencies may also be a range LO HI, drawn per episode, and the
+dynamics ranges are drawn per episode at reset. `--obs-history K` lets the actor see the last
+K observations and K - 1 actions. For example:
+
+    qmlp train --env HalfCheetah-v5 --preset paper --steps 300000 --obs-history 3 \
+        --obs-latency-steps 0 2 --action-latency-steps 0 1 --mass-scale 0.8 1.2 --friction-scale 0.8 1.2
+"""
 
 from __future__ import annotations
 
@@ -25,8 +35,51 @@ def register(sub) -> None:
                    "networks, e.g. 0-4 or 0,2,7 (each seed's run directory as if run alone; replaces --seed)")
     p.add_argument("--preset", choices=tuple(PRESETS), help="fill --hidden/--kappa/--init: paper, the "
                    "paper's Table V; ablation, its ablation study (n_h 64, kappa 1.0 for every env; MLP 256)")
-    add_dataclass_args(p, TrainConfig)
+    add_dataclass_args(p, TrainConfig, skip=("perturbations",))
+    add_perturbation_args(p.add_argument_group(
+        "perturbations of the training env (the bridge's settings, sim_bridge.params; each evaluation also runs "
+        "under them)"))
     p.set_defaults(func=run)
+
+
+def add_perturbation_args(group) -> None:
+    """One flag per sim_bridge.params.TRAIN_PERTURBATIONS field, its help the field's docstring; the
+    latencies take one number or a range LO HI."""
+    from qmlp_common.field_docs import field_docs
+    from sim_bridge.params import LATENCY_RANGES, TRAIN_PERTURBATIONS, BridgeConfig
+
+    add_dataclass_args(group, BridgeConfig, only=tuple(k for k in TRAIN_PERTURBATIONS if k not in LATENCY_RANGES),
+                       metavars={k: ("LO", "HI") for k in ("mass_scale", "friction_scale", "gear_scale")})
+    docs = field_docs(BridgeConfig)
+    for name in LATENCY_RANGES:
+        group.add_argument("--" + name.replace("_", "-"), type=int, nargs="+", metavar="K", dest=name, default=None,
+                           help=f"{docs[name]}; or LO HI: a range, each episode's latency drawn uniformly in it "
+                                "at reset (default: 0)")
+
+
+def perturbations_of(args: argparse.Namespace) -> dict:
+    """The perturbation flags given, by field name (a latency as [k] or [lo, hi])."""
+    from sim_bridge.params import LATENCY_RANGES, TRAIN_PERTURBATIONS
+
+    out = {}
+    for k in TRAIN_PERTURBATIONS:
+        v = getattr(args, k, None)
+        if v is None:
+            continue
+        if k in LATENCY_RANGES and len(v) > 2:
+            raise CLIError(f"--{k.replace('_', '-')} takes K or LO HI, got {len(v)} numbers")
+        out[k] = v
+    return out
+
+
+def as_flags(text: str) -> str:
+    """A message naming TrainConfig or perturbation fields, with the names written as flags."""
+    import re
+
+    from sim_bridge.params import TRAIN_PERTURBATIONS
+
+    names = "|".join(sorted(TRAIN_PERTURBATIONS, key=len, reverse=True))
+    return re.sub(r"(?<![-\w])(" + names + r")\b", lambda m: "--" + m.group(1).replace("_", "-"), text)
 
 
 def resolve_config(args: argparse.Namespace):
@@ -39,10 +92,11 @@ def resolve_config(args: argparse.Namespace):
                                    args.actor or TrainConfig.actor)
         except ValueError as e:
             raise CLIError(str(e)) from None
+    base["perturbations"] = perturbations_of(args)
     try:
         return dataclass_from_args(TrainConfig, args, **base).resolved().check()
     except (TypeError, ValueError) as e:
-        raise CLIError(str(e)) from None
+        raise CLIError(as_flags(str(e))) from None
 
 
 def run_seeds(args: argparse.Namespace) -> int:
@@ -83,7 +137,7 @@ def run_seeds(args: argparse.Namespace) -> int:
     except EnvError as e:
         raise CLIError(str(e)) from None
     except ValueError as e:
-        raise CLIError(str(e)) from None
+        raise CLIError(as_flags(str(e))) from None
     for r in results:
         print(done_line(r, seed=True))
     return 0
@@ -116,5 +170,7 @@ def run(args: argparse.Namespace) -> int:
         result = train(cfg, run_dir)
     except EnvError as e:
         raise CLIError(str(e)) from None
+    except ValueError as e:  # perturbations this env cannot take (dynamics on a non-MuJoCo env)
+        raise CLIError(as_flags(str(e))) from None
     print(done_line(result))
     return 0
