@@ -99,9 +99,10 @@ def test_a_full_disk_ends_the_run_with_its_reason_and_the_bag_recovers(how, ros_
         steps = steps_read_independently(bag)
         assert_every_step_from_the_first(steps)
         # up to the failure: the last step on disk is the one of the last /clock on disk (give or take
-        # a step: the recorder takes topic after topic), and the run did get past the first episode
+        # a step: the recorder takes topic after topic), and the run got well into its first episode (how far
+        # 1 MiB takes it depends on what each step records: /qmlp/sim_state made it less than one episode)
         assert abs(steps[-1][2] - t) <= 2 * DT + 1e-9, (steps[-1], t)
-        assert steps[-1][0] >= 1 and t > 300 * DT
+        assert t > 100 * DT, (steps[-1], t)
 
 
 @pytest.mark.timeout(240)
