@@ -1,4 +1,5 @@
-"""`qmlp sweep`: the plan (skip, resume, new), local parallel processes, and the Ray backend."""
+"""`qmlp sweep`: the plan (skip, resume, new), local parallel processes, and the Ray backend on a local
+instance (on a two-node cluster: tests/test_sweep_ray_cluster.py)."""
 
 from __future__ import annotations
 
@@ -79,6 +80,30 @@ def test_dry_run_prints_the_plan(tmp_path, capsys):
     assert not any(tmp_path.iterdir())  # nothing ran
 
 
+@pytest.mark.parametrize("args, msg", [
+    (["--storage", "/tmp/x"], "--storage is for --backend ray"),
+    (["--runtime-env", "{}"], "--runtime-env is for --backend ray"),
+    (["--backend", "ray", "--runtime-env", "{not json"], "--runtime-env: not valid JSON"),
+    (["--backend", "ray", "--runtime-env", "[1]"], "--runtime-env must be a mapping"),
+    (["--backend", "ray", "--runtime-env", "/nonexistent.yaml"], "--runtime-env /nonexistent.yaml: No such file"),
+    (["--backend", "ray", "--max-retries", "-1"], "--max-retries must be >= 0, got -1"),
+    (["--backend", "ray", "--storage", "nosuchfs://bucket/x", "--dry-run"], "--storage nosuchfs://bucket/x: "),
+])
+def test_ray_flags_are_checked_before_anything_runs(args, msg, capsys):
+    assert main(["sweep", str(TINY), *args]) == 2
+    assert msg in capsys.readouterr().err
+
+
+def test_ray_dry_run_plans_from_the_storage(tmp_path, capsys):
+    pytest.importorskip("pyarrow")
+    storage = f"file://{tmp_path}/store"
+    assert main(["sweep", str(TINY), "--backend", "ray", "--storage", storage, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert f"2 runs in {storage}: 0 done, 0 to resume, 2 new" in out
+    assert f"--out {storage}/Pendulum-v1-td3-qmlp-s0" in out
+    assert not (tmp_path / "store").exists()  # planning only reads
+
+
 @pytest.mark.timeout(200)
 def test_local_sweep_skips_finished_and_resumes_unfinished(tmp_path, capsys):
     assert main(["sweep", str(TINY), "--out", str(tmp_path), "--jobs", "2"]) == 0
@@ -113,7 +138,22 @@ def test_ray_backend_on_a_local_instance(tmp_path, capsys):
     assert main(["sweep", str(TINY), "--out", str(tmp_path), "--backend", "ray", "--address", "local",
                  "--jobs", "2"]) == 0
     out = capsys.readouterr().out
-    assert "2 of 2 runs finished" in out
+    assert "2 of 2 runs finished" in out and "2 runs: 2 done, 0 failed, 0 retried" in out
     for name in ("Pendulum-v1-td3-mlp-s0", "Pendulum-v1-td3-qmlp-s0"):
-        assert steps_of(tmp_path / name) == [0, 200, 400]
+        assert steps_of(tmp_path / name) == [0, 200, 400]  # the storage defaults to --out
         assert (tmp_path / name / "last.safetensors").is_file()
+        assert "done: 400 steps" in (tmp_path / f"{name}.log").read_text()
+
+
+def test_the_runtime_env_example_ships_this_checkout_with_pyprojects_versions():
+    """configs/ray-runtime-env.yaml (README: a cluster without qmlp-ros installed) pins what pyproject pins."""
+    import tomllib
+
+    import yaml
+
+    env = yaml.safe_load((CONFIGS / "ray-runtime-env.yaml").read_text())
+    project = tomllib.loads((CONFIGS.parent / "pyproject.toml").read_text())["project"]
+    specs = set(project["dependencies"]) | set(project["optional-dependencies"]["ray"])
+    assert env["working_dir"] == "." and ".git" in env["excludes"]
+    assert set(env["pip"]) <= specs, set(env["pip"]) - specs
+    assert {"torch==2.13.0", "pyarrow>=14"} <= set(env["pip"])

@@ -12,10 +12,10 @@ to training's own entry point, `python -m training CONFIG.json --out RUN_DIR` (t
 in a process of its own.
 
 Backends: `local` runs at most `jobs` processes at a time on this machine (default: one per
-core; each run uses one torch thread). `ray` submits the same runs as Ray tasks of one CPU
-each, to the cluster at `--address` (or a local Ray instance for `--address local`). On a
-cluster, OUT must be a path every node sees (shared storage) and every node needs qmlp-ros
-installed; each task runs `python -m training` with the worker's own Python.
+core; each run uses one torch thread). `ray` (training.sweep_ray) submits the same runs as
+Ray tasks of one CPU each, to the cluster at `--address` (or a local Ray instance for
+`--address local`); each run trains on its worker's own disk and keeps its run directory in a
+storage (a path or a pyarrow.fs URI, training.storage), which `plan` reads as it reads OUT here.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 from sim_bridge.envs import PAPER_ENVS
 
@@ -76,9 +76,36 @@ class RunSpec(NamedTuple):
         return run_dir_name(self.env, self.algo, self.actor, self.seed)
 
 
+class RunStore(Protocol):
+    """Where a sweep's run directories are: `LocalRuns` (a folder here) or a training.storage.Storage."""
+
+    def read_text(self, rel: str) -> str | None:
+        """The text of file `rel` ('/'-separated, relative to the folder), None if there is none."""
+        ...
+
+    def url(self, rel: str = "") -> str:
+        """Where `rel` is, as a user would name it."""
+        ...
+
+
+class LocalRuns:
+    """A folder of run directories on this machine (the local backend's OUT)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root).resolve()
+
+    def read_text(self, rel: str) -> str | None:
+        path = self.root / rel
+        return path.read_text() if path.is_file() else None
+
+    def url(self, rel: str = "") -> str:
+        return str(self.root / rel) if rel else str(self.root)
+
+
 class Planned(NamedTuple):
     spec: RunSpec
-    run_dir: Path
+    run_dir: str
+    """the run directory: a path here (local backend, a local storage) or a storage URI"""
     status: str
     """'done' (skipped), 'resume' (has a checkpoint short of the budget) or 'new'"""
     config: TrainConfig | None
@@ -169,12 +196,12 @@ def run_specs(cfg: SweepConfig) -> list[RunSpec]:
     return [RunSpec(e, a, k, s) for e in cfg.envs for a in cfg.algos for k in cfg.actors for s in cfg.seeds]
 
 
-def run_status(run_dir: Path, steps: int) -> str:
-    """'done' if the run's last checkpoint reaches `steps`, 'resume' if it has one short of it, else 'new'."""
-    ptr = run_dir / "checkpoint" / "latest.json"
-    if not ptr.is_file():
+def run_status(store: RunStore, name: str, steps: int) -> str:
+    """'done' if run `name`'s last checkpoint reaches `steps`, 'resume' if it has one short of it, else 'new'."""
+    ptr = store.read_text(f"{name}/checkpoint/latest.json")
+    if ptr is None:
         return "new"
-    return "done" if int(json.loads(ptr.read_text())["step"]) >= steps else "resume"
+    return "done" if int(json.loads(ptr)["step"]) >= steps else "resume"
 
 
 def run_config(cfg: SweepConfig, spec: RunSpec) -> TrainConfig:
@@ -187,29 +214,32 @@ def run_config(cfg: SweepConfig, spec: RunSpec) -> TrainConfig:
     return TrainConfig(**values).resolved().check()
 
 
-def resume_config(run_dir: Path, steps: int) -> TrainConfig:
-    """A run's own config.json with a new step budget: what it resumes with."""
-    return dataclasses.replace(TrainConfig(**json.loads((run_dir / "config.json").read_text())), steps=steps)
+def resume_config(config_json: str, steps: int) -> TrainConfig:
+    """A run's own config.json (its text) with a new step budget: what it resumes with."""
+    return dataclasses.replace(TrainConfig(**json.loads(config_json)), steps=steps)
 
 
-def plan(cfg: SweepConfig, out: str | Path | None = None) -> list[Planned]:
-    """Each run of the sweep with its status; a run directory of another run is an error."""
-    root = Path(out or cfg.out).resolve()
+def plan(cfg: SweepConfig, out: str | Path | None = None, store: RunStore | None = None) -> list[Planned]:
+    """Each run of the sweep with its status, from the run directories in `store` (default: the folder
+    `out`, else the config's out); a run directory of another run is an error."""
+    store = store if store is not None else LocalRuns(out or cfg.out)
     planned = []
     for spec in run_specs(cfg):
-        run_dir = root / spec.name
-        cfg_file = run_dir / "config.json"
-        if cfg_file.is_file():
-            have = json.loads(cfg_file.read_text())
+        run_dir = store.url(spec.name)
+        config_json = store.read_text(f"{spec.name}/config.json")
+        if config_json is not None:
+            have = json.loads(config_json)
             want = spec._asdict()
             if any(have.get(k) != v for k, v in want.items()):
                 got = {k: have.get(k) for k in want}
                 raise SweepConfigError(f"{run_dir} holds a run of {got}, not {want}; move it away or choose another out")
-        status = run_status(run_dir, cfg.steps)
-        if status == "done":
-            config = None
-        else:
-            config = resume_config(run_dir, cfg.steps) if status == "resume" else run_config(cfg, spec)
+        status = run_status(store, spec.name, cfg.steps)
+        config: TrainConfig | None = None
+        if status == "resume":
+            assert config_json is not None, f"{run_dir} has a checkpoint but no config.json"
+            config = resume_config(config_json, cfg.steps)
+        elif status == "new":
+            config = run_config(cfg, spec)
         planned.append(Planned(spec, run_dir, status, config))
     return planned
 
@@ -246,17 +276,9 @@ class RunProcess:
         Path(self.config_file).unlink(missing_ok=True)
 
 
-def run_one(config: dict, run_dir: str, log_path: str, header: str) -> int:
-    """One run to its end (a Ray task's body: plain arguments); its exit status."""
-    run = RunProcess(TrainConfig(**config), Path(run_dir), log_path, header)
-    try:
-        return run.proc.wait()
-    finally:
-        run.close()
-
-
 def log_path(p: Planned) -> str:
-    return str(p.run_dir.parent / f"{p.spec.name}.log")
+    """A local run's log, beside its run directory."""
+    return str(Path(p.run_dir).parent / f"{p.spec.name}.log")
 
 
 def describe(p: Planned) -> str:
@@ -275,7 +297,7 @@ def run_local(todo: list[Planned], jobs: int, report=print,
             while pending and len(running) < jobs:
                 p = pending.pop(0)
                 assert p.config is not None, f"{p.spec.name} is done; nothing to run"
-                run = RunProcess(p.config, p.run_dir, log_path(p), header(p))
+                run = RunProcess(p.config, Path(p.run_dir), log_path(p), header(p))
                 running[run] = p
                 report(f"started {p.spec.name} ({p.status}, pid {run.proc.pid})")
             time.sleep(0.2)
@@ -295,36 +317,3 @@ def run_local(todo: list[Planned], jobs: int, report=print,
                 run.proc.kill()
             run.close()
     return results
-
-
-def run_ray(todo: list[Planned], address: str | None, jobs: int | None, report=print,
-            header: Callable[[Planned], str] = describe) -> dict[str, int]:
-    """The same runs as Ray tasks of one CPU each; address 'local' starts a local Ray instance."""
-    try:
-        import ray
-    except ImportError:
-        raise SweepConfigError("the ray backend needs Ray: pip install 'qmlp-ros[ray]'") from None
-    started_here = not ray.is_initialized()
-    if started_here:
-        if address in (None, "local"):
-            ray.init(num_cpus=jobs or os.cpu_count(), include_dashboard=False, log_to_driver=False)
-        else:
-            ray.init(address=address, log_to_driver=False)
-    try:
-        task = ray.remote(num_cpus=1, max_retries=0)(run_one)
-        refs = {task.remote(dataclasses.asdict(p.config), str(p.run_dir), log_path(p), header(p)): p
-                for p in todo if p.config is not None}
-        for p in todo:
-            report(f"submitted {p.spec.name} ({p.status})")
-        results: dict[str, int] = {}
-        remaining = list(refs)
-        while remaining:
-            done, remaining = ray.wait(remaining, num_returns=1)
-            p = refs[done[0]]
-            rc = int(ray.get(done[0]))
-            results[p.spec.name] = rc
-            report(f"{'finished' if rc == 0 else 'FAILED'} {p.spec.name} (exit {rc}); log {log_path(p)}")
-        return results
-    finally:
-        if started_here:
-            ray.shutdown()

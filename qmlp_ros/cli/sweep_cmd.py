@@ -1,6 +1,11 @@
 """`qmlp sweep CONFIG`: train the cross product envs x algos x actors x seeds of a YAML config,
 one `qmlp train` run per directory; finished runs are skipped and unfinished ones resumed, so
 running the same command again continues a stopped sweep. See configs/paper-full.yaml.
+
+With --backend ray each run is a Ray task that trains on its worker's own disk and keeps its run
+directory in --storage (a path every node sees, or a pyarrow.fs URI such as s3://bucket/prefix;
+default: --out), syncing it at every checkpoint; a run whose worker dies is retried and resumes
+from the storage. README: "Running the paper's protocol on a cluster".
 """
 # Each run is trained by training's own entry point with its TrainConfig (training.sweep); the
 # `qmlp train` command shown for it (the dry run, the head of its log) is the one that makes the
@@ -10,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from .errors import CLIError
@@ -29,6 +35,13 @@ def register(sub) -> None:
                    "'local' or none starts a local Ray instance")
     p.add_argument("--jobs", type=int, help="runs at a time (default: one per core; ray: CPUs of a local instance)")
     p.add_argument("--out", metavar="DIR", help="folder of the run directories (default: the config's out)")
+    p.add_argument("--storage", metavar="URI", help="ray: where the run directories are kept, a path every node "
+                   "sees or a pyarrow.fs URI (file://, s3://, gs://, hdfs://); default: --out")
+    p.add_argument("--max-retries", type=int, default=3, metavar="N",
+                   help="ray: retries of a run whose worker or node dies (each resumes from the storage)")
+    p.add_argument("--runtime-env", metavar="JSON|FILE", help="ray: the job's runtime_env, inline JSON or a "
+                   "YAML/JSON file (e.g. configs/ray-runtime-env.yaml: working_dir + pip for a cluster without "
+                   "qmlp-ros installed); default: none, the workers' installed qmlp-ros")
     p.add_argument("--dry-run", action="store_true", help="print each run's status and command, run nothing")
     p.set_defaults(func=run)
 
@@ -68,22 +81,70 @@ def train_command(cfg: SweepConfig, p: Planned) -> list[str]:
     return args
 
 
+def load_runtime_env(text: str) -> dict:
+    """--runtime-env: inline JSON, or a YAML/JSON file holding a mapping."""
+    import json
+
+    import yaml
+
+    if text.lstrip().startswith(("{", "[")):
+        try:
+            env = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise CLIError(f"--runtime-env: not valid JSON: {e}") from None
+    else:
+        try:
+            env = yaml.safe_load(Path(text).read_text())
+        except OSError as e:
+            raise CLIError(f"--runtime-env {text}: {e.strerror or e}; give inline JSON or a YAML/JSON file") from None
+        except yaml.YAMLError as e:
+            raise CLIError(f"--runtime-env {text}: not valid YAML: {e}") from None
+    if not isinstance(env, dict):
+        raise CLIError(f"--runtime-env must be a mapping (working_dir, pip, env_vars, ...), got {type(env).__name__}")
+    return env
+
+
+def open_storage(location: str):
+    """--storage (or --out) as a training.storage.Storage; a bad URI or missing pyarrow is a CLIError."""
+    try:
+        from training.storage import Storage
+    except ImportError:
+        raise CLIError("the ray backend needs Ray and pyarrow: pip install 'qmlp-ros[ray]'") from None
+    try:
+        return Storage(location)
+    except ImportError:
+        raise CLIError("the ray backend needs pyarrow: pip install 'qmlp-ros[ray]'") from None
+    except (ValueError, OSError) as e:
+        raise CLIError(f"--storage {location}: {e}; expected a path or a pyarrow.fs URI (file://, s3://, gs://, "
+                       "hdfs://)") from None
+
+
 def run(args: argparse.Namespace) -> int:
-    from training.sweep import SweepConfigError, load_sweep_config, plan, run_local, run_ray
+    from training.sweep import SweepConfigError, load_sweep_config, plan, run_local
 
     if args.jobs is not None and args.jobs < 1:
         raise CLIError(f"--jobs must be >= 1, got {args.jobs}")
-    if args.address and args.backend != "ray":
-        raise CLIError("--address is for --backend ray")
+    if args.max_retries < 0:
+        raise CLIError(f"--max-retries must be >= 0, got {args.max_retries}")
+    if args.backend != "ray":
+        for flag, given in (("--address", args.address), ("--storage", args.storage),
+                            ("--runtime-env", args.runtime_env)):
+            if given:
+                raise CLIError(f"{flag} is for --backend ray")
+    runtime_env = load_runtime_env(args.runtime_env) if args.runtime_env else None
     try:
         cfg = load_sweep_config(args.config)
-        planned = plan(cfg, args.out)
+        storage = open_storage(args.storage or args.out or cfg.out) if args.backend == "ray" else None
+        planned = plan(cfg, args.out, store=storage)
     except SweepConfigError as e:
         raise CLIError(str(e)) from None
+    except OSError as e:  # the storage could not be read
+        raise CLIError(f"--storage {args.storage or args.out or cfg.out}: {e}") from None
     todo = [p for p in planned if p.status != "done"]
     counts = {s: sum(p.status == s for p in planned) for s in ("done", "resume", "new")}
-    print(f"sweep {args.config}: {len(planned)} runs in {planned[0].run_dir.parent if planned else '-'}: "
-          f"{counts['done']} done, {counts['resume']} to resume, {counts['new']} new")
+    where = storage.url() if storage is not None else os.path.dirname(planned[0].run_dir) if planned else "-"
+    print(f"sweep {args.config}: {len(planned)} runs in {where}: "
+          f"{counts['done']} done, {counts['resume']} to resume, {counts['new']} new", flush=True)
     if args.dry_run:
         for p in planned:
             print(f"  {p.status:>6}  {p.spec.name}" + (f"  qmlp {' '.join(train_command(cfg, p))}"
@@ -98,9 +159,15 @@ def run(args: argparse.Namespace) -> int:
         if args.backend == "local":
             results = run_local(todo, args.jobs or os.cpu_count() or 1, header=header)
         else:
-            results = run_ray(todo, args.address, args.jobs, header=header)
+            from training.sweep_ray import run_ray
+
+            assert storage is not None
+            results = run_ray(todo, storage, address=args.address, jobs=args.jobs, max_retries=args.max_retries,
+                              runtime_env=runtime_env, header=header, report=lambda line: print(line, flush=True))
     except SweepConfigError as e:
         raise CLIError(str(e)) from None
+    except ConnectionError as e:
+        raise CLIError(f"cannot reach the Ray cluster at {args.address}: {e}") from None
     failed = sorted(name for name, rc in results.items() if rc != 0)
     print(f"{len(results) - len(failed)} of {len(results)} runs finished" + (f"; failed: {', '.join(failed)}" if failed
                                                                               else ""))
