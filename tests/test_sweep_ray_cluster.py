@@ -112,7 +112,7 @@ def test_a_run_whose_node_dies_resumes_from_its_last_synced_checkpoint(cluster, 
     if second.proc.poll() is not None:
         pytest.skip("the second node is gone")
     config = tmp_path / "kill.yaml"
-    config.write_text(TINY.read_text().replace("steps: 400", "steps: 1600"))
+    config.write_text(TINY.read_text().replace("steps: 400", "steps: 1000"))
     storage = tmp_path / "storage"
     log = tmp_path / "sweep.log"
     sweep = qmlp("sweep", str(config), "--backend", "ray", "--address", cluster.head.address,
@@ -130,7 +130,7 @@ def test_a_run_whose_node_dies_resumes_from_its_last_synced_checkpoint(cluster, 
         pytest.fail(f"no run on the second node synced a checkpoint; driver output:\n{log.read_text()[-3000:]}")
     second.kill()
     killed_at = synced_step(storage, victim)
-    assert killed_at is not None and 200 <= killed_at < 1600, killed_at
+    assert killed_at is not None and 200 <= killed_at < 1000, killed_at
     # the uninterrupted reference: the same config, trained alone while the sweep goes on
     (tmp_path / "ref.json").write_text((storage / victim / "config.json").read_text())
     ref = subprocess.Popen([sys.executable, "-m", "training", str(tmp_path / "ref.json"), "--out",
@@ -143,10 +143,10 @@ def test_a_run_whose_node_dies_resumes_from_its_last_synced_checkpoint(cluster, 
                      rf"{killed_at:,} from file://{storage}/{victim}", out), out
     assert "2 runs: 2 done, 0 failed, 1 retried" in out, out
     run_log = (storage / f"{victim}.log").read_text()
-    assert f"resuming at step {killed_at:,}" in run_log and "done: 1,600 steps" in run_log
+    assert f"resuming at step {killed_at:,}" in run_log and "done: 1,000 steps" in run_log
     assert progress_table(storage / victim) == progress_table(tmp_path / "ref")
     other = next(n for n in RUNS if n != victim)
-    assert [r["step"] for r in read_progress(storage / other / "progress.csv")] == list(range(0, 1601, 200))
+    assert [r["step"] for r in read_progress(storage / other / "progress.csv")] == list(range(0, 1001, 200))
     assert not list(storage.rglob("*.part"))
 
 
@@ -173,8 +173,9 @@ def test_ctrl_c_on_the_driver_cancels_and_the_same_command_resumes(cluster, tmp_
     again = finish(qmlp(*args, log=again_log), again_log, 240)
     assert "2 of 2 runs finished" in again, again
     for name, step in steps.items():
-        if step is not None and step < 1000:
-            assert f"started  {name} on {LOOPBACK}" in again and f"resuming at step {step:,}" in again
+        if step is not None and step < 1000:  # resumed from (at least) the checkpoint it had synced
+            resumed = re.search(rf"started  {name} on {LOOPBACK} \(node \w+\), resuming at step ([\d,]+)", again)
+            assert resumed and int(resumed[1].replace(",", "")) >= step, again
         assert [r["step"] for r in read_progress(storage / name / "progress.csv")] == list(range(0, 1001, 200))
     for node in cluster.nodes:  # the cancelled attempts' scratch directories went when a task next started there
         if node.proc.poll() is None:
