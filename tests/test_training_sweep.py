@@ -87,7 +87,7 @@ def test_dry_run_prints_the_plan(tmp_path, capsys):
     (["--backend", "ray", "--runtime-env", "[1]"], "--runtime-env must be a mapping"),
     (["--backend", "ray", "--runtime-env", "/nonexistent.yaml"], "--runtime-env /nonexistent.yaml: No such file"),
     (["--backend", "ray", "--max-retries", "-1"], "--max-retries must be >= 0, got -1"),
-    (["--backend", "ray", "--storage", "nosuchfs://bucket/x", "--dry-run"], "--storage nosuchfs://bucket/x: "),
+    (["--backend", "ray", "--storage", "nosuchfs://bucket/x", "--dry-run"], "--storage expects a path or a pyarrow.fs URI (file://, s3://, gs://, hdfs://), got nosuchfs://bucket/x: "),
 ])
 def test_ray_flags_are_checked_before_anything_runs(args, msg, capsys):
     assert main(["sweep", str(TINY), *args]) == 2

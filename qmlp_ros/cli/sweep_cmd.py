@@ -115,8 +115,8 @@ def open_storage(location: str):
     except ImportError:
         raise CLIError("the ray backend needs pyarrow: pip install 'qmlp-ros[ray]'") from None
     except (ValueError, OSError) as e:
-        raise CLIError(f"--storage {location}: {e}; expected a path or a pyarrow.fs URI (file://, s3://, gs://, "
-                       "hdfs://)") from None
+        raise CLIError(f"--storage expects a path or a pyarrow.fs URI (file://, s3://, gs://, hdfs://), got "
+                       f"{location}: {e}") from None
 
 
 def run(args: argparse.Namespace) -> int:
