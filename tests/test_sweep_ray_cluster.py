@@ -44,10 +44,27 @@ def cluster():
         c.close()
 
 
-def qmlp(*args: str, log: Path) -> subprocess.Popen:
+@pytest.fixture
+def children():
+    """The test's own child processes (drivers, a reference run): stopped by PID at teardown, whatever happened."""
+    started: list[subprocess.Popen] = []
+    yield started
+    for proc in started:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=20)
+
+
+def qmlp(children: list, *args: str, log: Path) -> subprocess.Popen:
     with open(log, "ab") as f:
-        return subprocess.Popen([sys.executable, "-m", "qmlp_ros", *args], stdout=f, stderr=subprocess.STDOUT,
+        proc = subprocess.Popen([sys.executable, "-m", "qmlp_ros", *args], stdout=f, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, env={**os.environ, **ENV}, cwd=ROOT)
+    children.append(proc)
+    return proc
 
 
 def finish(proc: subprocess.Popen, log: Path, timeout: float) -> str:
@@ -68,10 +85,10 @@ def synced_step(storage: Path, name: str) -> int | None:
         return None
 
 
-def test_sweep_on_two_nodes_keeps_every_run_in_the_storage_and_report_reads_it(cluster, tmp_path):
+def test_sweep_on_two_nodes_keeps_every_run_in_the_storage_and_report_reads_it(cluster, children, tmp_path):
     storage = tmp_path / "storage"
     args = ("sweep", str(TINY), "--backend", "ray", "--address", cluster.head.address, "--storage", str(storage))
-    out = finish(qmlp(*args, log=tmp_path / "sweep.log"), tmp_path / "sweep.log", 180)
+    out = finish(qmlp(children, *args, log=tmp_path / "sweep.log"), tmp_path / "sweep.log", 180)
     assert "2 of 2 runs finished" in out, out
     assert re.search(r"2 runs: 2 done, 0 failed, 0 retried; wall time \d+:\d\d:\d\d", out), out
     # one run on each node, each in its own node's scratch directory, on loopback
@@ -101,11 +118,11 @@ def test_sweep_on_two_nodes_keeps_every_run_in_the_storage_and_report_reads_it(c
     assert rep.returncode == 0, rep.stderr
     assert "| Pendulum-v1 | TD3 | Q-MLP | 1 | 3 | 400 |" in rep.stdout
     # the same command again: everything is done, nothing is submitted
-    again = finish(qmlp(*args, log=tmp_path / "again.log"), tmp_path / "again.log", 120)
+    again = finish(qmlp(children, *args, log=tmp_path / "again.log"), tmp_path / "again.log", 120)
     assert "2 runs in" in again and "2 done, 0 to resume, 0 new" in again and "submitted" not in again
 
 
-def test_a_run_whose_node_dies_resumes_from_its_last_synced_checkpoint(cluster, tmp_path):
+def test_a_run_whose_node_dies_resumes_from_its_last_synced_checkpoint(cluster, children, tmp_path):
     """Kill the second node mid-run: the run is retried on the head from the storage's checkpoint, and its
     progress.csv is an uninterrupted run's (every evaluation once); a file:// URI storage."""
     second = cluster.nodes[1]
@@ -115,7 +132,7 @@ def test_a_run_whose_node_dies_resumes_from_its_last_synced_checkpoint(cluster, 
     config.write_text(TINY.read_text().replace("steps: 400", "steps: 1000"))
     storage = tmp_path / "storage"
     log = tmp_path / "sweep.log"
-    sweep = qmlp("sweep", str(config), "--backend", "ray", "--address", cluster.head.address,
+    sweep = qmlp(children, "sweep", str(config), "--backend", "ray", "--address", cluster.head.address,
                  "--storage", f"file://{storage}", "--max-retries", "2", log=log)
     # the run on the second node, once it has synced a checkpoint
     victim, end = None, time.monotonic() + 120
@@ -136,6 +153,7 @@ def test_a_run_whose_node_dies_resumes_from_its_last_synced_checkpoint(cluster, 
     ref = subprocess.Popen([sys.executable, "-m", "training", str(tmp_path / "ref.json"), "--out",
                             str(tmp_path / "ref")], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    children.append(ref)
     out = finish(sweep, log, 240)
     assert ref.wait(timeout=120) == 0
     assert "2 of 2 runs finished" in out, out
@@ -150,7 +168,7 @@ def test_a_run_whose_node_dies_resumes_from_its_last_synced_checkpoint(cluster, 
     assert not list(storage.rglob("*.part"))
 
 
-def test_ctrl_c_on_the_driver_cancels_and_the_same_command_resumes(cluster, tmp_path):
+def test_ctrl_c_on_the_driver_cancels_and_the_same_command_resumes(cluster, children, tmp_path):
     """SIGINT once a run has synced a checkpoint: the driver cancels its tasks and exits 130; the same
     command resumes that run from the storage and finishes the sweep, every evaluation once."""
     config = tmp_path / "ctrl-c.yaml"
@@ -158,7 +176,7 @@ def test_ctrl_c_on_the_driver_cancels_and_the_same_command_resumes(cluster, tmp_
     storage = tmp_path / "storage"
     args = ("sweep", str(config), "--backend", "ray", "--address", cluster.head.address, "--storage", str(storage))
     log = tmp_path / "sweep.log"
-    sweep = qmlp(*args, log=log)
+    sweep = qmlp(children, *args, log=log)
     end = time.monotonic() + 120
     while not any((synced_step(storage, n) or 0) >= 200 for n in RUNS):
         assert time.monotonic() < end and sweep.poll() is None, log.read_text()[-3000:]
@@ -170,7 +188,7 @@ def test_ctrl_c_on_the_driver_cancels_and_the_same_command_resumes(cluster, tmp_
     steps = {n: synced_step(storage, n) for n in RUNS}
     assert any(s is not None and s < 1000 for s in steps.values()), steps
     again_log = tmp_path / "again.log"
-    again = finish(qmlp(*args, log=again_log), again_log, 240)
+    again = finish(qmlp(children, *args, log=again_log), again_log, 240)
     assert "2 of 2 runs finished" in again, again
     for name, step in steps.items():
         if step is not None and step < 1000:  # resumed from (at least) the checkpoint it had synced

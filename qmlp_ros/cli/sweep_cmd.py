@@ -7,8 +7,8 @@ directory in --storage (a path every node sees, or a pyarrow.fs URI such as s3:/
 default: --out), syncing it at every checkpoint; a run whose worker dies is retried and resumes
 from the storage. README: "Running the paper's protocol on a cluster".
 """
-# Each run is trained by training's own entry point with its TrainConfig (training.sweep); the
-# `qmlp train` command shown for it (the dry run, the head of its log) is the one that makes the
+# Each run is trained from its TrainConfig by training's own entry point (local: a `python -m training`
+# process, training.sweep; ray: a task of training.sweep_ray); the `qmlp train` command shown for it (the dry run, the head of its log) is the one that makes the
 # same config, built here, where `qmlp train`'s flags are defined.
 
 from __future__ import annotations
