@@ -10,6 +10,8 @@ from training.evaluate import evaluate
 # issue 8: deterministic 10-episode evaluation, seed 0
 MIN_RETURN = {"HalfCheetah-v5": 5000.0, "Hopper-v5": 1800.0, "Walker2d-v5": 800.0}
 """issue 8's targets; Walker2d (no target there): a floor under the shipped 1,028 / 1,946"""
+ROBUST_SUFFIX = "-robust"
+"""a policy trained under the loop's perturbations (issue 17): <Env>-<algo>-<actor>-robust"""
 
 
 @pytest.mark.parametrize("path", shipped_policies(), ids=lambda p: p.stem)
@@ -18,7 +20,8 @@ def test_shipped_policy_loads_and_matches_env(path):
     info = env_info(pol.card.env_id)
     load_policy(path, obs_dim=info.obs_dim, act_dim=info.act_dim)
     assert pol.card.action_low == info.action_low and pol.card.action_high == info.action_high
-    assert path.stem == f"{pol.card.env_id}-{pol.card.spec.algo}-{pol.card.spec.kind}"
+    name = f"{pol.card.env_id}-{pol.card.spec.algo}-{pol.card.spec.kind}"
+    assert path.stem == name + (ROBUST_SUFFIX if pol.card.train_perturbations else "")
     for side in (".progress.csv", ".command"):
         assert (SHIPPED_DIR / f"{path.stem}{side}").is_file(), f"{path.stem}{side} missing"
     assert path.stat().st_size < 2_000_000  # weights only, no buffers
@@ -29,7 +32,7 @@ def test_shipped_policy_return(path):
     pol = load_policy(path)
     if pol.card.env_id not in MIN_RETURN:
         pytest.skip(f"no return target for {pol.card.env_id}")
-    res = evaluate(pol.numpy_actor(), pol.card.env_id, episodes=10, seed=0)
+    res = evaluate(pol.policy(), pol.card.env_id, episodes=10, seed=0)  # with its observation history, if any
     assert res.mean >= MIN_RETURN[pol.card.env_id], f"{path.stem}: {res.mean:.1f}"
 
 
@@ -53,3 +56,32 @@ def test_shipped_command_is_the_one_that_made_it(path):
 
     seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
     assert card.seed in seeds and card.train_steps <= args.steps
+
+
+# --- the robust policies (issue 17) --------------------------------------------------------------
+UNSEEN_SEED = 50_000
+"""episode seeds no training used: the runs' own env is seeded 0 and runs on, their evaluations use
+10_000 + i and 20_000 + i"""
+ROBUST_FLOORS = {
+    # name: (floor on the nominal return, floor on return at 1 step of observation latency / nominal)
+    "HalfCheetah-v5-td3-qmlp-robust": (5000.0, 0.80),  # issue 17's targets
+    "HalfCheetah-v5-td3-mlp-robust": (4000.0, 0.60),  # no target: a floor under the measured figures
+}
+
+
+@pytest.mark.parametrize("name", sorted(ROBUST_FLOORS))
+def test_robust_policy_keeps_its_return_under_observation_latency(name):
+    """Skipped only while the policy is not shipped yet (policies/shipped/NAME.safetensors missing): the runs
+    of configs/robust-queue.txt make them. In-process, which is the ROS loop's lockstep result (parity);
+    ROBUSTNESS.md has the same measure through the loop."""
+    path = SHIPPED_DIR / f"{name}.safetensors"
+    if not path.is_file():
+        pytest.skip(f"{path.name} is not shipped yet (configs/robust-queue.txt trains it)")
+    pol = load_policy(path)
+    assert pol.card.train_perturbations and pol.card.obs_history > 1
+    nominal = evaluate(pol.policy(), pol.card.env_id, episodes=10, seed=UNSEEN_SEED)
+    delayed = evaluate(pol.policy(), pol.card.env_id, episodes=10, seed=UNSEEN_SEED,
+                       perturbations={"obs_latency_steps": 1})
+    floor, keep = ROBUST_FLOORS[name]
+    assert nominal.mean >= floor, f"{name}: nominal {nominal.mean:.1f}"
+    assert delayed.mean >= keep * nominal.mean, f"{name}: {delayed.mean:.1f} at 1 step, nominal {nominal.mean:.1f}"

@@ -30,9 +30,10 @@ NOISE_LEVELS = {"action": (0.0, *PAPER_ACTION_NOISE), "obs": (0.0, *PAPER_OBS_NO
 """noise kind -> levels evaluated; 0.0 is the noise-free column both tables share"""
 TABLE_NAME = {"action": "Table III: action noise", "obs": "Table IV: observation noise",
               "obs_latency": "observation latency (env steps)", "action_latency": "action latency (env steps)",
-              "drop": "observation drop probability"}
+              "drop": "observation drop probability",
+              "dynamics": "dynamics (mass and friction x U(1 - d, 1 + d) per episode)"}
 """table titles by kind: the paper's two, and the loop perturbations `qmlp robustness --via-ros` adds"""
-ZERO_LABEL = {"obs_latency": "none", "action_latency": "none", "drop": "none"}
+ZERO_LABEL = {"obs_latency": "none", "action_latency": "none", "drop": "none", "dynamics": "none"}
 """header of the level-0 column by kind (default "no noise")"""
 
 

@@ -4,8 +4,9 @@ MLP per noise level, averaged over environments) and a plot of return against no
 
 With --via-ros every cell (policy x perturbation kind x level) runs through the closed ROS
 loop instead (`qmlp sim`, lockstep, recorded; one bag per cell), over the paper's noise
-levels and the loop's latency and drop levels, and the tables come from the bags
-(qmlp_ros/robustness_ros.py). --kinds and --levels make a small sweep.
+levels and the loop's latency, drop and dynamics levels, and the tables come from the bags
+(qmlp_ros/robustness_ros.py). --kinds and --levels make a small sweep. --via-ros also takes
+policy files (e.g. policies/shipped/*.safetensors), each named by its file's stem.
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ from .errors import CLIError
 def register(sub) -> None:
     p = sub.add_parser("robustness", help="Tables III and IV: best checkpoints under action/observation noise",
                        description=__doc__)
-    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories, or folders holding them")
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR",
+                   help="run directories, or folders holding them (--via-ros: policy files too)")
     p.add_argument("--episodes", type=int, default=10, help="deterministic episodes per noise level (default 10)")
     p.add_argument("--seed", type=int, default=0, help="episode i is seeded SEED + i, for every policy (default 0)")
     p.add_argument("--jobs", type=int, default=1, help="evaluations in parallel processes (default 1)")
@@ -31,7 +33,8 @@ def register(sub) -> None:
     g = p.add_argument_group("through the ROS loop")
     g.add_argument("--via-ros", action="store_true", help="run every cell in the closed ROS loop, one bag per cell")
     g.add_argument("--kinds", default=None, metavar="K,K",
-                   help="--via-ros: perturbation kinds, from action,obs,obs_latency,action_latency,drop (default all)")
+                   help="--via-ros: perturbation kinds, from action,obs,obs_latency,action_latency,drop,dynamics "
+                        "(default all)")
     g.add_argument("--levels", type=int, default=None, metavar="N",
                    help="--via-ros: only the first N levels of each kind (default all)")
     g.add_argument("--max-episode-steps", type=int, default=0, help="--via-ros: time limit per episode (0: env's)")
@@ -81,7 +84,7 @@ def run_via_ros(args: argparse.Namespace) -> int:
     from policies.policy_file import PolicyFileError
     from qmlp_ros import robustness_ros as rr
     from sim_bridge.envs import EnvError
-    from training.runs import RunDirError, find_runs
+    from training.runs import RunDirError
 
     if args.jobs != 1:
         raise CLIError("--via-ros runs one loop at a time (it needs the cores): leave --jobs at 1")
@@ -103,7 +106,7 @@ def run_via_ros(args: argparse.Namespace) -> int:
             print(f"[{done + 1}/{total}] {cell.run_name}: {cell.name}", file=sys.stderr, flush=True)
 
     try:
-        results = rr.measure_via_ros(find_runs(args.run_dirs), root, kinds, args.levels, args.episodes, args.seed,
+        results = rr.measure_via_ros(rr.sources(args.run_dirs), root, kinds, args.levels, args.episodes, args.seed,
                                      args.max_episode_steps, progress)
     except (RunDirError, PolicyFileError, EnvError, rr.CellFailed) as e:
         raise CLIError(str(e)) from None
