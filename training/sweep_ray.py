@@ -247,14 +247,18 @@ def run_ray(todo: list[Planned], storage: Storage, *, address: str | None = None
                f"storage {storage.url()}")
 
         def take_events() -> None:
-            for ev in ray.get(events.drain.remote(), timeout=60):
+            try:
+                got = ray.get(events.drain.remote(), timeout=60)
+            except ray.exceptions.RayError:  # progress lines are a courtesy: the runs go on without them
+                return
+            for ev in got:
                 st = states[ev[1]]
                 if ev[0] == "synced":
                     st.step = ev[2]
                     continue
-                _, name, attempt, node, scratch, step, when = ev
+                _, name, attempt, node, scratch, step, _ = ev
                 st.attempts, st.status = max(st.attempts, attempt), "running"
-                st.started = st.started or when
+                st.started = st.started or time.time()  # the driver's clock, as for `ended`
                 st.step = step if step is not None else st.step
                 where = "new" if step is None else f"resuming at step {step:,}"
                 if attempt > 1:
