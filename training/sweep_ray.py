@@ -46,7 +46,9 @@ from .storage import Storage
 from .sweep import Planned, RunSpec, SweepConfigError, describe
 
 SCRATCH_ENV = "QMLP_SCRATCH"
-"""a node's environment variable naming the folder its runs train in (default: qmlp-scratch in Ray's temp dir)"""
+"""a node's environment variable naming the folder its runs train in, on a disk of that node's own (a scratch
+directory whose process is gone is removed as dead: a folder shared by nodes would lose live ones); default:
+qmlp-scratch in the node's Ray temp dir"""
 RETRY_EXCEPTIONS: list[type[BaseException]] = [OSError]
 """exceptions raised by a run that Ray retries (its worker's disk, the storage); other errors would recur"""
 
