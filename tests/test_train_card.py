@@ -111,3 +111,22 @@ def test_report_tabulates_either_evaluation(tmp_path, capsys):
     write_run(tmp_path / "plain", "mlp", 1, [0, 10], None)
     assert main(["report", str(tmp_path / "plain"), "--evaluation", "perturbed"]) == 2
     assert "no perturbed_mean_return column; the run was trained without perturbations" in capsys.readouterr().err
+
+
+def test_qmlp_eval_takes_the_loop_perturbations_and_the_cards(tmp_path, capsys):
+    from training.evaluate import evaluate_policy_file
+
+    pol = random_policy(tmp_path / "r.safetensors", obs_history=2, train_perturbations=ROBUST)
+    assert main(["eval", str(pol), "--episodes", "2", "--seed", "7", "--training-perturbations", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["perturbations"] == ROBUST
+    want = evaluate_policy_file(pol, episodes=2, seed=7, perturbations=ROBUST)
+    assert got["returns"] == want.returns.tolist()
+    assert main(["eval", str(pol), "--episodes", "2", "--seed", "7", "--obs-latency-steps", "1", "--json"]) == 0
+    one = json.loads(capsys.readouterr().out)
+    assert one["perturbations"] == {"obs_latency_steps": [1]}
+    assert one["returns"] == evaluate_policy_file(pol, episodes=2, seed=7,
+                                                  perturbations={"obs_latency_steps": 1}).returns.tolist()
+    assert one["returns"] != evaluate_policy_file(pol, episodes=2, seed=7).returns.tolist()
+    assert main(["eval", str(pol), "--obs-latency-steps", "2", "1"]) == 2
+    assert "--obs-latency-steps range [2, 1] has hi < lo" in capsys.readouterr().err

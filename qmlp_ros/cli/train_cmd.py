@@ -42,13 +42,14 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def add_perturbation_args(group) -> None:
-    """One flag per sim_bridge.params.TRAIN_PERTURBATIONS field, its help the field's docstring; the
-    latencies take one number or a range LO HI."""
+def add_perturbation_args(group, skip: tuple[str, ...] = ()) -> None:
+    """One flag per sim_bridge.params.TRAIN_PERTURBATIONS field (but `skip`), its help the field's docstring;
+    the latencies take one number or a range LO HI. `qmlp train` and `qmlp eval` take them."""
     from qmlp_common.field_docs import field_docs
     from sim_bridge.params import LATENCY_RANGES, TRAIN_PERTURBATIONS, BridgeConfig
 
-    add_dataclass_args(group, BridgeConfig, only=tuple(k for k in TRAIN_PERTURBATIONS if k not in LATENCY_RANGES),
+    add_dataclass_args(group, BridgeConfig, only=tuple(k for k in TRAIN_PERTURBATIONS if k not in LATENCY_RANGES
+                                                       and k not in skip),
                        metavars={k: ("LO", "HI") for k in ("mass_scale", "friction_scale", "gear_scale")})
     docs = field_docs(BridgeConfig)
     for name in LATENCY_RANGES:
