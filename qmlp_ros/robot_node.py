@@ -58,7 +58,8 @@ walks itself to `active`; a configure that fails then ends the process, exit sta
   derived from its env id for older files; an env whose observation needs simulator-only
   terms is refused, naming them and the env options that remove them), subscribe to /odom
   if the layout has a free base. Fails, and stays unconfigured, with the reason logged.
-- activate: commands from the next state (on_state) or tick (timer) on.
+- activate: commands from the next state (on_state) or tick (timer) on; a policy with an
+  observation history (policies.history) starts its history again from that state.
 - deactivate: publishes exactly one zero command (zero effort; the zero action), then no more.
 - cleanup: forgets the policy; shutdown: as deactivate if active. SIGINT/SIGTERM while active
   deactivates first, so the robot gets its zero command.
@@ -116,6 +117,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 
+from policies.history import reset_policy
 from policies.layout import LayoutError, ObservationLayout, OdomState
 from sim_bridge import topics
 from sim_bridge.layouts import policy_layout
@@ -282,6 +284,8 @@ class RobotPolicyNode(LifecycleNode):
         if ret != SUCCESS:
             return ret
         self.control.restart()
+        if self.active is not None:  # a policy with an observation history starts it again at its first state
+            reset_policy(self.active.actor)
         with self._cmd_lock:
             self._serving = True
         self.lifecycle_state = "active"
