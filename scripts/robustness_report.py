@@ -2,6 +2,7 @@
 
     .venv/bin/python scripts/robustness_report.py                  # measure through the loop, then write
     .venv/bin/python scripts/robustness_report.py --from-json      # write again from the last measurement
+    .venv/bin/python scripts/robustness_report.py --keep           # measure only policies new since the last
 
 Policies: the shipped HalfCheetah-v5 TD3 Q-MLP and MLP, nominal (`...-td3-qmlp`) and trained under
 the loop's perturbations (`...-td3-qmlp-robust`, configs/robust-queue.txt), whichever exist: the
@@ -15,11 +16,17 @@ its seed and runs on; its evaluations use 10_000 + i and 20_000 + i).
 
 Writes ROBUSTNESS.md, the cells as JSON (results/robustness/ros.json, what --from-json reads) and
 one return-against-latency plot per policy (results/plots/robustness-ros-<policy>.png).
+
+Each cell holds /tmp/qmlp-bench.lock shared while it runs (`--lock`): a benchmark that takes it
+exclusive (benchmarks/README.md) waits for the cell under way and then has the machine to itself;
+the cells are lockstep, so their results do not depend on the load, but a benchmark's would.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import json
 import sys
 from pathlib import Path
@@ -56,8 +63,22 @@ def shipped(names=POLICIES) -> list[Path]:
 
 
 # --- measuring ---------------------------------------------------------------------------------
+@contextlib.contextmanager
+def bench_lock(path: str | None):
+    """Hold `path` as a shared flock meanwhile (None: no lock)."""
+    if not path:
+        yield
+        return
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_SH)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def measure(files: list[Path], bags: Path, episodes: int, seed: int, levels: int | None,
-            max_episode_steps: int) -> dict:
+            max_episode_steps: int, lock: str | None = None) -> dict:
     """Every cell of every policy through the loop; the JSON form write() reads."""
     from policies.policy_file import load_policy
     from qmlp_ros import robustness_ros as rr
@@ -66,8 +87,12 @@ def measure(files: list[Path], bags: Path, episodes: int, seed: int, levels: int
         if done < total:
             print(f"[{done + 1}/{total}] {cell.run_name}: {cell.name}", file=sys.stderr, flush=True)
 
-    results = rr.measure_via_ros(rr.sources(files), bags, KINDS, levels, episodes, seed, max_episode_steps,
-                                 progress)
+    cells = rr.plan(rr.sources(files), rr.levels_for(KINDS, levels), bags)
+    results = []
+    for i, c in enumerate(cells):
+        progress(i, len(cells), c)
+        with bench_lock(lock):
+            results.append(rr.run_cell(c, bags, episodes, seed, max_episode_steps))
     policies = {}
     for f in files:
         pol = load_policy(f)
@@ -80,6 +105,12 @@ def measure(files: list[Path], bags: Path, episodes: int, seed: int, levels: int
               "lengths": r.lengths, "watchdog": r.watchdog, "steps_per_s": r.steps_per_s} for r in results]
     return {"env": ENV, "episodes": episodes, "seed": seed, "max_episode_steps": max_episode_steps,
             "kinds": list(KINDS), "policies": policies, "cells": cells}
+
+
+def _sha256(f: Path) -> str:
+    from policies.policy_file import load_policy
+
+    return load_policy(f).sha256
 
 
 def _command(f: Path) -> str:
@@ -247,6 +278,8 @@ def plot(tables: dict, out_dir: Path) -> list[Path]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--from-json", action="store_true", help="write from the last measurement (--json) instead")
+    ap.add_argument("--keep", action="store_true", help="keep the last measurement's cells of every policy whose file "
+                    "(sha256) and settings are unchanged; measure the others")
     ap.add_argument("--episodes", type=int, default=10, help="episodes per cell (default 10)")
     ap.add_argument("--seed", type=int, default=UNSEEN_SEED, help=f"episode i is seeded SEED + i (default {UNSEEN_SEED})")
     ap.add_argument("--levels", type=int, default=None, help="only the first N levels of each kind (default all)")
@@ -255,6 +288,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(ROOT / "ROBUSTNESS.md"), help="the Markdown file (default ROBUSTNESS.md)")
     ap.add_argument("--json", default=str(JSON_OUT), help=f"the measurement (default {JSON_OUT.relative_to(ROOT)})")
     ap.add_argument("--plots", default=str(PLOTS), help=f"the plots' folder (default {PLOTS.relative_to(ROOT)})")
+    ap.add_argument("--lock", default="/tmp/qmlp-bench.lock",
+                    help="hold this file's flock shared during each cell ('' for none; default /tmp/qmlp-bench.lock)")
     a = ap.parse_args(argv)
     js = Path(a.json)
     if a.from_json:
@@ -263,10 +298,24 @@ def main(argv: list[str] | None = None) -> int:
         files = shipped()
         if not files:
             sys.exit(f"no shipped {ENV} TD3 policy in {SHIPPED_DIR} ({', '.join(POLICIES)})")
+        old = json.loads(js.read_text()) if a.keep and js.is_file() else None
+        same = old is not None and (old["episodes"], old["seed"], old.get("max_episode_steps", 0), old.get("levels")) \
+            == (a.episodes, a.seed, a.max_episode_steps, a.levels)
+        kept = {f.stem for f in files if same and f.stem in old["policies"]
+                and old["policies"][f.stem]["sha256"] == _sha256(f)}
         import tempfile
 
+        todo = [f for f in files if f.stem not in kept]
         with tempfile.TemporaryDirectory(prefix="qmlp-robustness-") as tmp:
-            data = measure(files, Path(a.bags or tmp), a.episodes, a.seed, a.levels, a.max_episode_steps)
+            data = measure(todo, Path(a.bags or tmp), a.episodes, a.seed, a.levels, a.max_episode_steps,
+                           a.lock or None) if todo \
+                else {"env": ENV, "episodes": a.episodes, "seed": a.seed, "max_episode_steps": a.max_episode_steps,
+                      "kinds": list(KINDS), "policies": {}, "cells": []}
+        data["levels"] = a.levels
+        if kept:
+            print(f"kept the last measurement of {', '.join(sorted(kept))}", file=sys.stderr)
+            data["policies"] = {**{n: old["policies"][n] for n in kept}, **data["policies"]}
+            data["cells"] = [c for c in old["cells"] if c["policy"] in kept] + data["cells"]
         js.parent.mkdir(parents=True, exist_ok=True)
         js.write_text(json.dumps(data, indent=1) + "\n")
     cmd = (".venv/bin/python scripts/robustness_report.py" + (f" --episodes {data['episodes']}" if data["episodes"] != 10

@@ -64,7 +64,7 @@ def test_the_generator_runs_through_the_loop_on_the_shipped_policies(ros_domain,
     assert SHIPPED_DIR / "HalfCheetah-v5-td3-qmlp.safetensors" in have
     assert rr.main(["--episodes", "1", "--levels", "1", "--max-episode-steps", "40", "--out", str(tmp_path / "R.md"),
                     "--json", str(tmp_path / "ros.json"), "--plots", str(tmp_path / "plots"),
-                    "--bags", str(tmp_path / "bags")]) == 0
+                    "--bags", str(tmp_path / "bags"), "--lock", ""]) == 0
     text = (tmp_path / "R.md").read_text()
     for p in have:
         assert f"| {p.stem} | " in text
