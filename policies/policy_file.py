@@ -73,6 +73,10 @@ class PolicyCard:
     layout: dict | None = None
     """observation layout (ObservationLayout.to_dict(): sources, clips, action joints and gears), or None:
     files written before layouts, and envs without one; sim_bridge.layouts.policy_layout falls back to the env id"""
+    env_kwargs: dict = field(default_factory=dict)
+    """the options its env was made with, gymnasium.make(env_id, **env_kwargs) (`qmlp train --env-kwargs`; e.g.
+    {"include_cfrc_ext_in_observation": false}); {}: the env's defaults. `qmlp eval`, `qmlp sim` and the bridge
+    make the same env from it"""
     train_perturbations: dict | None = None
     """the perturbations of the env it was trained in (sim_bridge.params.TRAIN_PERTURBATIONS names, lists for
     ranges: e.g. {"obs_latency_steps": [0, 2], "mass_scale": [0.8, 1.2]}); {} = none; None = not recorded

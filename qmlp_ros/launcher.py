@@ -61,6 +61,15 @@ own defaults (sim_bridge.params.BridgeConfig), but `episodes` 3 (a run ends) and
 are set by the launcher itself (part_commands)."""
 
 
+ROBOT_LOCKSTEP_MAX_STATE_AGE_S = 1e6
+"""`qmlp sim --interface robot` in lockstep: the policy node's max_state_age_s. The sim clock stands still while
+the bridge waits for a command, so no state can grow old, and a state can be "ahead" of the node's clock only
+when /clock messages come late or not at all: the node reads /clock best effort (as rclpy's time source does,
+to match any clock publisher), and on a loaded 2-core machine three in a row came after their states (the node's
+clock 0.15 s behind a state, over the default 0.1 s: a withheld command, a watchdog step in a deterministic
+run). Realtime runs keep the node's default, where the age means what it means on a robot."""
+
+
 def bridge_config(**values) -> BridgeConfig:
     """SIM_BRIDGE with these fields changed, converted and type-checked as the bridge does
     (sim_bridge.params.config_from_values: lists for ranges are fine; ValueError names a bad value)."""
@@ -90,6 +99,8 @@ class SimConfig:
     """the policy node's policy_dir: swaps may load only files inside it (None: any)"""
     keep_going: bool = False
     """a policy node or recorder that dies is a fault, reported, and the bridge finishes its episodes"""
+    env_kwargs: dict = field(default_factory=dict)
+    """the env's options (the policy card's env_kwargs): the bridge makes its env with them"""
 
 
 @dataclass
@@ -135,9 +146,14 @@ def run_metadata(cfg: SimConfig) -> dict:
     """What the recorder writes as the run's settings (`--meta`): perturbations as the JSON of those
     that differ from the bridge's defaults."""
     b = cfg.bridge
-    return {"env": cfg.env, "seed": b.seed, "mode": b.mode, "episodes": b.episodes, "rate_factor": b.rate_factor,
+    meta = {"env": cfg.env, "seed": b.seed, "mode": b.mode, "episodes": b.episodes, "rate_factor": b.rate_factor,
             "watchdog_timeout": b.watchdog_timeout, "policy": cfg.policy,
             "perturbations": json.dumps(perturbations(b), sort_keys=True)}
+    if b.interface != "qmlp":  # (a qmlp-interface run's metadata is what it was before the robot interface)
+        meta |= {"interface": b.interface, "command_interface": b.command_interface}
+    if cfg.env_kwargs:
+        meta["env_kwargs"] = json.dumps(cfg.env_kwargs, sort_keys=True)
+    return meta
 
 
 def part_commands(cfg: SimConfig, meta: dict) -> dict[str, list[str]]:
@@ -149,18 +165,30 @@ def part_commands(cfg: SimConfig, meta: dict) -> dict[str, list[str]]:
         for k, v in meta.items():
             rec += ["--meta", f"{k}={v}"]
         out["recorder"] = rec
-    out["policy_node"] = py + ["policy-node", "--policy", cfg.policy, "--env", cfg.env]
+    robot = cfg.bridge.interface == "robot"
+    if robot:  # the robot-interface node, walked to active by itself, on the bridge's sim clock (its stamps)
+        out["policy_node"] = py + ["policy-node", "--policy", cfg.policy, "--interface", "robot",
+                                   "--command-interface", cfg.bridge.command_interface, "--autostart"]
+    else:
+        out["policy_node"] = py + ["policy-node", "--policy", cfg.policy, "--env", cfg.env]
     if cfg.policy_dir:
         out["policy_node"] += ["--policy-dir", cfg.policy_dir]
-    if cfg.bag:  # the bridge cannot see whether the recorder hears the actions: the policy node waits for it
+    if cfg.bag and not robot:  # the bridge cannot see whether the recorder hears the actions: the policy node waits
         out["policy_node"] += ["--wait-for-action-subscribers", "2"]
+    if robot:  # without sim time the node's clock is wall time, and every sim stamp a clock mismatch
+        out["policy_node"] += ["--ros-args", "-p", "use_sim_time:=true"]
+        if cfg.bridge.mode == "lockstep":
+            out["policy_node"] += ["-p", f"max_state_age_s:={ROBOT_LOCKSTEP_MAX_STATE_AGE_S!r}"]
     bridge_cfg = dataclasses.replace(
         cfg.bridge, wait_for_recorder=bool(cfg.bag),
         # the launcher's monitor (and the recorder) must hear the episode events of even a short run
         wait_for_event_subscribers=2 if cfg.bag else 1)
     params: dict = {"max_episode_steps": cfg.max_episode_steps} if cfg.max_episode_steps else {}
     params |= changed(bridge_cfg)  # every setting that is not the bridge's own default
-    bridge = py + ["bridge", "--env", cfg.env, "--ros-args"]
+    bridge = py + ["bridge", "--env", cfg.env]
+    if cfg.env_kwargs:
+        bridge += ["--env-kwargs", json.dumps(cfg.env_kwargs, sort_keys=True)]
+    bridge += ["--ros-args"]
     for k, v in params.items():
         bridge += ["-p", f"{k}:={_param(v)}"]
     out["bridge"] = bridge

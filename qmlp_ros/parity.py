@@ -20,6 +20,11 @@ reward, terminated and truncated, and the observation after the step with the re
 observation stamped with the step. The first value outside tolerance is reported as
 (episode, step, what, component, ROS value, in-process value); step 0 is the reset
 observation.
+
+With `interface robot` (the bridge plays the robot: the policy node reads /joint_states and /odom
+and answers on /effort_controller/commands) the promise is the same, and the recorded observation
+is the one the policy node built: the policy's layout (policies.layout) applied to the recorded
+/joint_states and /odom of that stamp. The env is made with the card's `env_kwargs` on both sides.
 """
 
 from __future__ import annotations
@@ -62,6 +67,11 @@ class ParityConfig:
     rtol: float = RTOL
     timeout: float = 900.0
     """seconds before the ROS run counts as failed"""
+    interface: str = "qmlp"
+    """the loop's topics: `qmlp` (/qmlp/observation, /qmlp/action) or `robot` (/joint_states, /odom,
+    /effort_controller/commands; the bridge's and the policy node's interface robot)"""
+    command_interface: str = "effort"
+    """interface robot: `effort` (action x gear; the bridge divides by the gear) or `normalized` commands"""
 
 
 @dataclass(frozen=True)
@@ -187,15 +197,42 @@ def _first_component(ros: Sequence[float], ref: np.ndarray, atol: float, rtol: f
     return None
 
 
+def robot_observations(rec: RunRecords, layout) -> dict[int, Sequence[float]]:
+    """A robot-interface bag's observations by stamp: `layout` (policies.layout.ObservationLayout) applied to
+    each recorded /joint_states and the /odom of its stamp, as the policy node builds them. A state the
+    layout cannot read is left out (the replay then names it a missing observation)."""
+    from policies.layout import ObservationInputError, OdomState
+
+    build = layout.builder()
+    odom = {o.stamp_ns: o.values for o in rec.odoms}
+    out: dict[int, Sequence[float]] = {}
+    for js in rec.joint_states:
+        o = odom.get(js.stamp_ns)
+        state = None if o is None else OdomState((o[0], o[1], o[2]), (o[3], o[4], o[5], o[6]), (o[7], o[8], o[9]),
+                                                 (o[10], o[11], o[12]))
+        try:
+            out[js.stamp_ns] = build(js.names, js.position, js.velocity, state).tolist()
+        except ObservationInputError:
+            continue
+    return out
+
+
 def first_difference(rec: RunRecords, act: Callable[[np.ndarray], np.ndarray], core: SimCore, seed: int,
-                     episodes: int | None = None, atol: float = ATOL, rtol: float = RTOL) -> Difference | None:
+                     episodes: int | None = None, atol: float = ATOL, rtol: float = RTOL,
+                     layout=None) -> Difference | None:
     """Replay the bag's episodes in-process (module docstring) and return the first difference, or None.
 
     `core` must be built as the bridge built its own (same env and time limit, no perturbations);
-    the bag's episode index e is replayed with seed `seed + e`, as the bridge seeds it.
+    the bag's episode index e is replayed with seed `seed + e`, as the bridge seeds it. A robot-interface
+    bag needs the policy's `layout` (its observations are built from the recorded states).
     """
     steps = sorted(rec.steps, key=lambda s: s.stamp_ns)
-    obs_by_stamp = {o.stamp_ns: o.values for o in rec.observations}
+    if rec.interface == "robot":
+        if layout is None:
+            raise ValueError("a robot-interface bag needs the policy's layout to rebuild its observations")
+        obs_by_stamp = robot_observations(rec, layout)
+    else:
+        obs_by_stamp = {o.stamp_ns: o.values for o in rec.observations}
     dt = infer_dt_ns(steps)
     groups = split_episodes(steps)
     seen = {g[0].episode for g in groups}
@@ -261,13 +298,16 @@ def check_parity(cfg: ParityConfig) -> ParityReport:
 
     from .launcher import SimConfig, bridge_config, run_sim
 
-    env = cfg.env or load_policy(cfg.policy).card.env_id
-    info = env_info(env)
+    card = load_policy(cfg.policy).card
+    env = cfg.env or card.env_id
+    options = dict(card.env_kwargs or {}) if card.env_id == env else {}  # the env the policy was trained on
+    info = env_info(env, options)
     pol = load_policy(cfg.policy, obs_dim=info.obs_dim, act_dim=info.act_dim, env_id=env)
-    env_kwargs = {"max_episode_steps": cfg.max_episode_steps} if cfg.max_episode_steps else None
+    env_kwargs = options | ({"max_episode_steps": cfg.max_episode_steps} if cfg.max_episode_steps else {})
+    robot = cfg.interface == "robot"
 
     def make_core() -> SimCore:  # as the bridge makes its own
-        return SimCore(env, env_kwargs=env_kwargs)
+        return SimCore(env, env_kwargs=env_kwargs or None)
 
     # --- in-process: exactly what `qmlp eval` runs --------------------------------------------
     core = make_core()
@@ -279,9 +319,10 @@ def check_parity(cfg: ParityConfig) -> ParityReport:
     # --- the ROS loop, recorded -------------------------------------------------------------------
     with tempfile.TemporaryDirectory(prefix="qmlp-parity-") as tmp:
         bag = cfg.bag or str(Path(tmp) / "bag")
-        res = run_sim(SimConfig(env=env, policy=str(Path(cfg.policy).resolve()),
-                                bridge=bridge_config(episodes=cfg.episodes, mode="lockstep", seed=cfg.seed),
-                                bag=bag, max_episode_steps=cfg.max_episode_steps,
+        bridge = bridge_config(episodes=cfg.episodes, mode="lockstep", seed=cfg.seed, interface=cfg.interface,
+                               command_interface=cfg.command_interface)
+        res = run_sim(SimConfig(env=env, policy=str(Path(cfg.policy).resolve()), bridge=bridge,
+                                bag=bag, max_episode_steps=cfg.max_episode_steps, env_kwargs=options,
                                 timeout=cfg.timeout, log_dir=str(Path(tmp) / "logs")),
                       meta={"policy_sha256": pol.sha256, "purpose": "check-parity"})
         by_ep = {int(e["episode"]): e for e in res.episodes}
@@ -295,9 +336,14 @@ def check_parity(cfg: ParityConfig) -> ParityReport:
         if (Path(bag) / "metadata.yaml").exists() or any(Path(bag).glob("*.mcap")):
             rec = read_records(bag)
             core = make_core()
+            layout = None
+            if robot:
+                from sim_bridge.layouts import policy_layout
+
+                layout = policy_layout(pol.card)[0]
             try:
                 report.first_difference = first_difference(rec, pol.policy(), core, cfg.seed, cfg.episodes,
-                                                           cfg.atol, cfg.rtol)
+                                                           cfg.atol, cfg.rtol, layout=layout)
             finally:
                 core.close()
             bag_returns = _bag_returns(rec)

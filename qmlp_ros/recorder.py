@@ -3,7 +3,8 @@
 `qmlp record [--topics T ...] [--out DIR] [--meta KEY=VALUE ...] [--min-free-mb MB] [--ros-args ...]`
 
 Subscribes raw (the CDR bytes go to the file as received, never deserialised) to the
-chosen topics, by default every topic of sim_bridge.topics.TOPICS but its own status, and
+chosen topics, by default every topic of sim_bridge.topics.TOPICS but its own status and those of
+its ROBOT_TOPICS (/odom, /effort_controller/commands, /diagnostics), and
 writes them with qmlp_ros.bag.writer.BagWriter (layout: qmlp_ros/bag/__init__.py). Topics
 outside the contract are subscribed when they appear on the graph, with the type they are
 published with.
@@ -13,6 +14,7 @@ published with.
 | loop, clock       | reliable, volatile, keep last `depth`  | as the publishers offer; `depth` (10,000) rides   |
 |                   |                                        | out seconds of a descheduled recorder at 1 kHz   |
 | latched, events   | reliable, transient local, keep last `depth` | a late recorder still gets the current value and past episode events |
+| robot: state, command, diagnostics | reliable, volatile, keep last `depth` | as loop; matches reliable and best-effort publishers |
 | not in contract   | reliable, volatile, keep last `depth`  | matches reliable and best-effort publishers      |
 
 Recording guarantees:
@@ -128,8 +130,10 @@ class RecordingStopped(Exception):
 
 
 def default_topics() -> list[str]:
-    """What `qmlp record` records by default: every contract topic but the recorder's own status."""
-    return [t.name for t in contract.TOPICS if t.name != contract.RECORDER_STATUS]
+    """What `qmlp record` records by default: every contract topic but the recorder's own status, then the
+    robot interface's (/odom, /effort_controller/commands, /diagnostics; /joint_states is both)."""
+    names = [t.name for t in contract.TOPICS if t.name != contract.RECORDER_STATUS]
+    return names + [t.name for t in contract.ROBOT_TOPICS if t.name not in names]
 
 
 def _sim_time(clock_cdr: bytes | None) -> float | None:
@@ -164,6 +168,8 @@ class Recorder:
         self.durable_clock: bytes | None = None
         """the last /clock message whole on disk (at the last flush that completed)"""
         names = list(topic_names) if topic_names else default_topics()
+        self.requested = list(topic_names or [])
+        """the topics asked for by name (empty: the default ones)"""
         self.topics: list[_Topic] = []
         for name in dict.fromkeys(names):
             try:
@@ -232,7 +238,8 @@ class Recorder:
         # The offers of the publishers known now (rosbag2 records the same: one map per publisher).
         offers = [qos_yaml.profile_dict(i.qos_profile) for i in self.node.get_publishers_info_by_topic(t.name)]
         if not offers and t.kind:
-            offers = [qos_yaml.profile_dict(contract.qos(t.kind))]
+            qos = contract.qos(t.kind) if t.kind in contract.QOS_DOC else contract.robot_qos(t.kind)
+            offers = [qos_yaml.profile_dict(qos)]
         return self.bag.add_topic(t.name, t.type, offers)
 
     def _note_json(self, t: _Topic, data: bytes) -> None:
@@ -282,12 +289,14 @@ class Recorder:
         return {t.name: t.count for t in self.topics}
 
     def close(self) -> BagMetadata:
-        """Register topics that got no message (so the bag lists them), add run metadata, finish.
+        """Register topics that got no message (so the bag lists them; of the robot interface's topics, only
+        those given by name: a qmlp-interface run has no /odom or commands), add run metadata, finish.
 
         StorageError if the file system refuses it (the bag is then recoverable)."""
         self.flush()
+        quiet_ok = set(self.requested) | {t.name for t in contract.TOPICS}
         for t in self.topics:
-            if t.channel is None and t.type:
+            if t.channel is None and t.type and t.name in quiet_ok:
                 t.channel = self._open_channel(t)
         run: dict[str, Any] = {}
         if self.latched.active_policies:
@@ -297,7 +306,8 @@ class Recorder:
         for k, v in self.latched.values.items():
             if k not in self.bag.run_metadata:
                 run[k] = v
-        run["recorded_counts"] = self.counts()
+        run["recorded_counts"] = {k: n for k, n in self.counts().items()
+                                  if n or k in quiet_ok}  # the topics the bag lists
         self.bag.update_run_metadata(run)
         return self.bag.close()
 

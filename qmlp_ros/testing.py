@@ -211,18 +211,24 @@ class ClosedLoop:
 
 
 def random_policy(path: str | Path, env: str = "HalfCheetah-v5", kind: str = "qmlp", seed: int = 0,
-                  hidden: int = 32, obs_history: int = 1, train_perturbations: dict | None = None) -> Path:
+                  hidden: int = 32, obs_history: int = 1, train_perturbations: dict | None = None,
+                  env_kwargs: dict | None = None, layout: bool = False) -> Path:
     """A randomly initialised policy file for `env` (a stand-in actor for loop tests), optionally with an
-    observation history of `obs_history` K and a card that says it was trained under `train_perturbations`."""
+    observation history of `obs_history` K and a card that says it was trained under `train_perturbations`;
+    for `env` made with `env_kwargs` (on the card), and with the env's layout on the card (`layout`, or
+    whenever env_kwargs are given: a card from `qmlp train` has both)."""
     from policies.arch import ActorSpec
     from policies.networks import make_actor
     from policies.policy_file import PolicyCard, save_policy
     from sim_bridge.envs import env_info
+    from sim_bridge.layouts import card_layout
 
-    info = env_info(env)
+    kwargs = dict(env_kwargs or {})
+    info = env_info(env, kwargs)
     spec = ActorSpec.build(kind, info.obs_dim, info.act_dim, hidden, kappa=1.0, obs_history=obs_history)
     actor = make_actor(spec, info.action_low, info.action_high, seed=seed)
     save_policy(path, PolicyCard(env, spec, info.action_low, info.action_high, seed=seed,
+                                 layout=card_layout(env, kwargs) if layout or kwargs else None, env_kwargs=kwargs,
                                  train_perturbations=train_perturbations), actor.state_dict())
     return Path(path)
 

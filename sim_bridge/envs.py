@@ -5,9 +5,12 @@ from __future__ import annotations
 import contextlib
 import difflib
 import functools
+import json
 import sys
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from .perturb import mujoco_model
 
@@ -102,11 +105,30 @@ def info_of(env, env_id: str) -> EnvInfo:
     )
 
 
+def env_info(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> EnvInfo:
+    """Dims, bounds and dt of an env made with `env_kwargs` (a policy card's env options; made once and closed)."""
+    return _env_info(env_id, json.dumps(dict(env_kwargs or {}), sort_keys=True))
+
+
 @functools.lru_cache(maxsize=32)
-def env_info(env_id: str) -> EnvInfo:
-    """Dims, bounds and dt of an env (made once and closed)."""
-    env = make_env(env_id)
+def _env_info(env_id: str, kwargs_json: str) -> EnvInfo:
+    env = make_env(env_id, **json.loads(kwargs_json))
     try:
         return info_of(env, env_id)
     finally:
         env.close()
+
+
+def parse_env_kwargs(text: str | None, what: str = "env_kwargs") -> dict[str, Any]:
+    """Env options given as a JSON object (`{"include_cfrc_ext_in_observation": false}`); '' or None: none.
+    Raises EnvError saying what was wrong."""
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except ValueError as e:
+        raise EnvError(f"{what} must be a JSON object, e.g. '{{\"include_cfrc_ext_in_observation\": false}}': "
+                       f"{e}") from None
+    if not isinstance(value, dict):
+        raise EnvError(f"{what} must be a JSON object (keyword -> value), got {type(value).__name__} {text!r}")
+    return value

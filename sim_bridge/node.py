@@ -75,7 +75,10 @@ messages between DDS and it, steps the core and publishes.
 |---|---|---|---|
 | `env` | string | `--env` | Gymnasium env id (read-only) |
 | `max_episode_steps` | int | 0 | time limit in steps, 0 = the env's own (read-only) |
+| `env_kwargs` | string | `--env-kwargs` | the env's options as a JSON object, e.g. `{"include_cfrc_ext_in_observation": false}` (`qmlp sim` passes the policy card's; read-only) |
 | `mode` | string | lockstep | `lockstep`: publish an observation, wait for the action answering it, step (deterministic). `realtime`: step every env dt x rate_factor wall seconds with the latest action (zero-order hold). |
+| `interface` | string | qmlp | `qmlp`: /qmlp/observation out, /qmlp/action in. `robot`: the bridge plays a robot: /joint_states (and /odom for a free base) out, one stamp per step, std_msgs/Float64MultiArray commands in on /effort_controller/commands, each paired with the state it answers by its label `stamp_ns=<ns>`; the stepping rules are the same (read-only) |
+| `command_interface` | string | effort | robot interface: what a command's data holds, in the env's actuator order: `effort` (N m or N; the bridge divides by the actuator gear) or `normalized` (the action, the env's units) (read-only) |
 | `seed` | int | 0 | seed of the next episode; episode i after it is seeded seed + i (setting it restarts the sequence) |
 | `episodes` | int | 0 | exit (status 0) after this many complete episodes; 0 = run forever |
 | `rate_factor` | double | 1.0 | realtime: wall seconds per env step = env dt x rate_factor (1 = real time, 0.1 = 10x faster) |
@@ -94,8 +97,8 @@ messages between DDS and it, steps the core and publishes.
 | `gear_scale` | double[2] | [1.0, 1.0] | [lo, hi]: actuator gear (strength) scaled by U(lo, hi), drawn per episode at reset (MuJoCo envs) |
 | `perturb_seed` | int | 0 | seed of the perturbation draws (dynamics, drops, jitter), combined with each episode's seed |
 | `pause_step_count` | int | 1 | steps that one /qmlp/step_once call advances while paused |
-| `wait_for_policy` | bool | true | at start, wait until /qmlp/observation has a subscriber and /qmlp/action a publisher (both modes), so the first observations are not lost to DDS discovery |
-| `wait_for_recorder` | bool | false | at start, also wait until every per-step topic (/clock, /joint_states, /qmlp/observation, /qmlp/step) has a subscriber besides the policy: set by `qmlp sim` when it records, so the recording starts with the first message |
+| `wait_for_policy` | bool | true | at start, wait until /qmlp/observation has a subscriber and /qmlp/action a publisher (both modes), so the first observations are not lost to DDS discovery; interface robot: /joint_states (and /odom) a subscriber, /effort_controller/commands a publisher, and a policy node that publishes /qmlp/policy_status in state active |
+| `wait_for_recorder` | bool | false | at start, also wait until every per-step topic (/clock, /joint_states, /qmlp/observation, /qmlp/step; robot: /odom for /qmlp/observation) has a subscriber besides the policy: set by `qmlp sim` when it records, so the recording starts with the first message |
 | `wait_for_event_subscribers` | int | 0 | at start, also wait until /qmlp/episode has this many subscribers: `qmlp sim` sets it so that its own monitor (and the recorder) hear every episode event of a short run |
 <!-- params:end -->
 Noise sigmas, latency, drop and jitter act from the next step; dynamics ranges and
@@ -120,26 +123,38 @@ parameter at start.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
 from typing import Any, cast
 
 import numpy as np
+from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import String
+from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
 from . import topics as T
 from .core import SimCore, episode_seed
-from .envs import EnvError
+from .envs import EnvError, parse_env_kwargs
 from .joints import joint_reader
-from .params import FIELDS, START_PARAMS, BridgeConfig, EnvLimits, config_from_values, effective_latency, problems
+from .odometry import free_base_odometry
+from .params import (
+    FIELDS,
+    READ_ONLY,
+    START_PARAMS,
+    BridgeConfig,
+    EnvLimits,
+    config_from_values,
+    effective_latency,
+    problems,
+)
 from .ros_process import Pump, RosArgsError, run_node
 from .sim_state import mujoco_state_reader
 from .stepper import NO_STAMP, Decision, Kind, Stepper, Verdict
@@ -172,7 +187,7 @@ class BridgeNode(Node):
     parameters, moves messages between DDS and the stepper, steps the core and publishes.
     """
 
-    def __init__(self, env_id: str, max_episode_steps: int = 0, **node_kwargs) -> None:
+    def __init__(self, env_id: str, max_episode_steps: int = 0, env_kwargs: str = "", **node_kwargs) -> None:
         super().__init__(NODE_NAME, **node_kwargs)
         # --- the env: read-only parameters, then the core ---------------------------------
         doc = {p.name: p.doc for p in START_PARAMS}
@@ -181,13 +196,19 @@ class BridgeNode(Node):
                 read_only=True, description=doc["env"])).value
             max_steps = self.declare_parameter("max_episode_steps", int(max_episode_steps), ParameterDescriptor(
                 read_only=True, description=doc["max_episode_steps"])).value
+            kwargs_text = self.declare_parameter("env_kwargs", env_kwargs or "", ParameterDescriptor(
+                read_only=True, description=doc["env_kwargs"])).value
         except InvalidParameterTypeException as e:
-            raise BridgeError(f"{e}: env is a string, max_episode_steps an integer") from None
+            raise BridgeError(f"{e}: env is a string, max_episode_steps an integer, env_kwargs a JSON string") from None
 
         try:
-            self.core = SimCore(env_id, env_kwargs={"max_episode_steps": max_steps} if max_steps else None)
+            self.env_kwargs = parse_env_kwargs(kwargs_text)
+            make_kwargs = self.env_kwargs | ({"max_episode_steps": max_steps} if max_steps else {})
+            self.core = SimCore(env_id, env_kwargs=make_kwargs or None)
         except EnvError as e:
             raise BridgeError(str(e)) from None
+        except TypeError as e:  # an option the env does not take
+            raise BridgeError(f"env {env_id!r} does not take the options {kwargs_text}: {e}") from None
         info = self.core.info
         if not info.dt:
             raise BridgeError(f"env {env_id!r} does not report its dt; the bridge needs it for the sim clock")
@@ -201,7 +222,13 @@ class BridgeNode(Node):
             raise BridgeError("; ".join(bad))
         self._seed_base, self._seed_index = self.cfg.seed, 0
         self._apply(self.cfg)
-        self.stepper = Stepper(self.core, info.dt, self.cfg, time.monotonic())
+        self.robot = self.cfg.interface == "robot"
+        self.layout = self._robot_layout(env_id) if self.robot else None
+        try:
+            self.stepper = Stepper(self.core, info.dt, self.cfg, time.monotonic(),
+                                   gears=self.layout.gears if self.layout else None)
+        except ValueError as e:
+            raise BridgeError(str(e)) from None
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._on_parameters_set)
 
@@ -211,13 +238,25 @@ class BridgeNode(Node):
         # transient-local so that a recorder that starts late still gets them.
         self.pub_clock = self.create_publisher(Clock, T.CLOCK, T.qos("clock"))
         self.pub_joints = self.create_publisher(JointState, T.JOINT_STATES, T.qos("loop"))
-        self.pub_obs = self.create_publisher(JointState, T.OBSERVATION, T.qos("loop"))
+        # the robot interface (self.robot): /odom for a free base, commands in; no /qmlp/observation or /qmlp/action
+        self.odometry = free_base_odometry(self.core.env.unwrapped.model, self.core.env.unwrapped.data) \
+            if self.robot else None
+        self.pub_odom = self.create_publisher(Odometry, T.ODOM, T.qos("loop")) if self.odometry else None
+        self.pub_obs = None if self.robot else self.create_publisher(JointState, T.OBSERVATION, T.qos("loop"))
         self.pub_step = self.create_publisher(JointState, T.STEP, T.qos("loop"))
         self.pub_state = self.create_publisher(JointState, T.SIM_STATE, T.qos("loop"))
         self.pub_episode = self.create_publisher(String, T.EPISODE, T.qos("events"))
         self.pub_perturb = self.create_publisher(String, T.PERTURBATIONS, T.qos("latched"))
         self.pub_status = self.create_publisher(String, T.BRIDGE_STATUS, T.qos("latched"))
-        self.sub_action = self.create_subscription(JointState, T.ACTION, self._on_action, T.qos("loop", reader=True))
+        if self.robot:  # forward_command_controller's QoS (the policy node's command writer)
+            self.sub_action = self.create_subscription(Float64MultiArray, T.EFFORT_COMMANDS, self._on_command,
+                                                       T.robot_qos("command"))
+            self._policy_state = ""  # the robot policy node's lifecycle state, from /qmlp/policy_status
+            self.sub_policy_status = self.create_subscription(String, T.POLICY_STATUS, self._on_policy_status,
+                                                              T.qos("latched"))
+        else:
+            self.sub_action = self.create_subscription(JointState, T.ACTION, self._on_action,
+                                                       T.qos("loop", reader=True))
         self.create_service(Trigger, T.SRV_RESET, self._on_reset)
         self.create_service(SetBool, T.SRV_PAUSE, self._on_pause)
         self.create_service(Trigger, T.SRV_STEP, self._on_step_once)
@@ -230,6 +269,10 @@ class BridgeNode(Node):
         self.msg_step = JointState(name=list(T.STEP_FIELDS))
         self.msg_joints = JointState(name=list(self.joints.names))
         self.msg_clock = Clock()
+        self.msg_odom = Odometry()
+        if self.odometry is not None:
+            self.msg_odom.header.frame_id = self.odometry.frame_id
+            self.msg_odom.child_frame_id = self.odometry.child_frame_id
         self.state_reader = mujoco_state_reader(self.core.env)  # None for a Box2D env: no /qmlp/sim_state
         self.msg_state = JointState(name=self.state_reader.names if self.state_reader else [])
 
@@ -262,7 +305,7 @@ class BridgeNode(Node):
                 default = safe_default
             # dynamic_typing: `-p rate_factor:=1` (an integer) is accepted and converted by
             # params.convert, which names the expected type when a value does not fit.
-            d = ParameterDescriptor(description=docs.get(name, ""), dynamic_typing=True)
+            d = ParameterDescriptor(description=docs.get(name, ""), dynamic_typing=True, read_only=name in READ_ONLY)
             values[name] = self.declare_parameter(name, default, d).value
         try:
             return config_from_values(values)
@@ -300,7 +343,35 @@ class BridgeNode(Node):
             self._seed_base, self._seed_index = cfg.seed, 0
         self._publish_perturbations()
 
+    def _robot_layout(self, env_id: str):
+        """The env's layout (sim_bridge.layouts): its action joints and gears, as the policy node reads them."""
+        from policies.layout import LayoutError
+
+        from .layouts import derive_layout
+
+        try:
+            return derive_layout(self.core.env, env_id, self.env_kwargs)
+        except LayoutError as e:
+            raise BridgeError(f"interface robot: {e}") from None
+
     # --- callbacks: actions and services -----------------------------------------------------
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        label = msg.layout.dim[0].label if msg.layout.dim else ""
+        r = self.stepper.on_command(label, msg.data, time.monotonic())
+        if r.verdict is Verdict.UNSTAMPED:
+            self.get_logger().info(f"command ignored: {r.reason}", throttle_duration_sec=LOG_THROTTLE_S)
+        elif r.verdict is Verdict.STALE:
+            self.get_logger().info(f"stale command ({label}; current state {self.stepper.obs_ns} ns): ignored",
+                                   throttle_duration_sec=LOG_THROTTLE_S)
+        elif r.verdict is Verdict.REJECTED:
+            self.get_logger().warning(f"rejected command ({label}): {r.reason}", throttle_duration_sec=LOG_THROTTLE_S)
+        elif r.clipped:
+            self.get_logger().info("command outside the action bounds: clipped", throttle_duration_sec=LOG_THROTTLE_S)
+
+    def _on_policy_status(self, msg: String) -> None:
+        with contextlib.suppress(ValueError, AttributeError):  # not a qmlp policy status: keep the last
+            self._policy_state = str(json.loads(msg.data).get("state", ""))
+
     def _on_action(self, msg: JointState) -> None:
         ns = T.stamp_to_ns(msg.header.stamp)
         r = self.stepper.on_action(ns, msg.effort, time.monotonic())
@@ -373,10 +444,15 @@ class BridgeNode(Node):
         policy, and the first step waits for the watchdog.
         """
         logged = False
+        state_pub = self.pub_joints if self.robot else self.pub_obs
+        assert state_pub is not None
+        state_pubs = [state_pub] + ([self.pub_odom] if self.pub_odom else [])
         while not (self.stop_requested or self.done) and self.context.ok():
-            ready = self.pub_obs.get_subscription_count() and self.sub_action.get_publisher_count()
+            ready = all(p.get_subscription_count() for p in state_pubs) and self.sub_action.get_publisher_count()
+            if ready and self.robot:  # a qmlp policy node (it publishes its status) must be active first
+                ready = not self.count_publishers(T.POLICY_STATUS) or self._policy_state == "active"
             if ready and self.cfg.wait_for_recorder:
-                ready = self.pub_obs.get_subscription_count() >= 2 and all(
+                ready = all(p.get_subscription_count() >= 2 for p in state_pubs) and all(
                     p.get_subscription_count() for p in (self.pub_clock, self.pub_joints, self.pub_step)
                     + ((self.pub_state,) if self.state_reader else ()))
             if ready and self.cfg.wait_for_event_subscribers:
@@ -384,8 +460,9 @@ class BridgeNode(Node):
             if ready:
                 break
             if not logged:
-                self.get_logger().info(f"waiting for a policy (a subscriber of {self.pub_obs.topic_name} "
-                                       f"and a publisher of {self.sub_action.topic_name})")
+                self.get_logger().info(f"waiting for a policy (a subscriber of {state_pub.topic_name} and a "
+                                       f"publisher of {self.sub_action.topic_name}"
+                                       f"{', in state active' if self.robot else ''})")
                 logged = True
             self._housekeeping()
             time.sleep(HOUSEKEEPING_S)
@@ -462,7 +539,10 @@ class BridgeNode(Node):
         self.t_ns += self.dt_ns
         ns = self.t_ns
         done = r.terminated or r.truncated
-        self._publish_observation(r.obs, ns, terminal=done)
+        if self.robot:
+            self._publish_robot_state(ns, terminal=done)
+        else:
+            self._publish_observation(r.obs, ns, terminal=done)
         m = self.msg_step
         _stamp(m.header.stamp, ns)
         m.position = [r.reward, float(r.terminated), float(r.truncated), float(self.episode),
@@ -470,14 +550,41 @@ class BridgeNode(Node):
                       float(applied_flags)]
         m.effort = r.applied_action
         self.pub_step.publish(m)
-        self._publish_joints_and_clock(ns)
+        if self.robot:
+            self._publish_sim_state(ns)
+        else:
+            self._publish_joints_and_clock(ns)
         if done:
             self._end_episode("terminated" if r.terminated else "truncated")
         return True
 
+    def _publish_robot_state(self, ns: int, terminal: bool = False) -> None:
+        """Interface robot: /clock first (a sim-time policy node judges the state's age by it), then the
+        state (/odom, /joint_states) with the same stamp, unless it is dropped."""
+        _stamp(self.msg_clock.clock, ns)
+        self.pub_clock.publish(self.msg_clock)
+        if not self.stepper.observe(ns, terminal):
+            return  # dropped: neither message goes out
+        if self.odometry is not None and self.pub_odom is not None:
+            m = self.msg_odom
+            _stamp(m.header.stamp, ns)
+            o = self.odometry.read()
+            p, q = m.pose.pose.position, m.pose.pose.orientation
+            p.x, p.y, p.z = o.position
+            q.x, q.y, q.z, q.w = o.orientation_xyzw
+            v, w = m.twist.twist.linear, m.twist.twist.angular
+            v.x, v.y, v.z = o.linear
+            w.x, w.y, w.z = o.angular
+            self.pub_odom.publish(m)
+        j = self.msg_joints
+        _stamp(j.header.stamp, ns)
+        j.position, j.velocity, j.effort = self.joints.read()
+        self.pub_joints.publish(j)
+
     def _publish_observation(self, obs: np.ndarray, ns: int, terminal: bool = False) -> None:
         if not self.stepper.observe(ns, terminal):
             return  # dropped
+        assert self.pub_obs is not None
         m = self.msg_obs
         _stamp(m.header.stamp, ns)
         m.header.frame_id = T.EPISODE_START if self._episode_start else ""  # a history policy starts again here
@@ -492,6 +599,9 @@ class BridgeNode(Node):
         self.pub_joints.publish(m)
         _stamp(self.msg_clock.clock, ns)
         self.pub_clock.publish(self.msg_clock)
+        self._publish_sim_state(ns)
+
+    def _publish_sim_state(self, ns: int) -> None:
         if self.state_reader is not None:
             m = self.msg_state
             _stamp(m.header.stamp, ns)
@@ -521,8 +631,12 @@ class BridgeNode(Node):
         self._publish_event({"event": "start", "episode": self.episode, "seed": self.episode_seed,
                              "stamp": ns / 1e9, "dynamics": self.core.scales.as_dict()})
         self._publish_perturbations()
-        self._publish_observation(obs, ns)
-        self._publish_joints_and_clock(ns)
+        if self.robot:
+            self._publish_robot_state(ns)
+            self._publish_sim_state(ns)
+        else:
+            self._publish_observation(obs, ns)
+            self._publish_joints_and_clock(ns)
 
     def _end_episode(self, reason: str) -> None:
         core = self.core
@@ -563,10 +677,11 @@ class BridgeNode(Node):
         rate = (c.steps - steps0) / max(now - wall0, 1e-9)
         if state is None:
             state = "done" if self.done else "paused" if self.paused else "running"
-        d = {"state": state, "mode": self.cfg.mode, "sim_time": self.t_ns / 1e9, "episode": self.episode,
+        d = {"state": state, "mode": self.cfg.mode, "interface": self.cfg.interface, "sim_time": self.t_ns / 1e9, "episode": self.episode,
              "steps": c.steps, "episodes": n.episodes, "interrupted": n.interrupted, "rejected": c.rejected,
              "clipped": c.clipped, "watchdog": n.watchdog, "late": n.late, "missing": n.missing,
-             "dropped": n.dropped, "stale": n.stale, "overruns": n.overruns, "steps_per_s": round(rate, 1),
+             "dropped": n.dropped, "stale": n.stale, "overruns": n.overruns, "unstamped": n.unstamped,
+             "steps_per_s": round(rate, 1),
              "elapsed_s": round(now - self._started_wall, 3) if self._started_wall else 0.0}
         period_error = self.stepper.period_error_ms()
         if period_error:
@@ -589,7 +704,7 @@ class BridgeNode(Node):
         self.core.close()
 
 
-def main(env_id: str, max_episode_steps: int = 0, ros_args: list[str] | None = None) -> int:
+def main(env_id: str, max_episode_steps: int = 0, ros_args: list[str] | None = None, env_kwargs: str = "") -> int:
     """Run the bridge until done; returns the exit status. Raises BridgeError for a bad start.
 
     The one node idiom (sim_bridge.ros_process.run_node): SIGINT/SIGTERM set `stop_requested`,
@@ -603,7 +718,7 @@ def main(env_id: str, max_episode_steps: int = 0, ros_args: list[str] | None = N
 
     argv = ["qmlp-bridge", "--ros-args", *ros_args] if ros_args else ["qmlp-bridge"]
     try:
-        return run_node(lambda: BridgeNode(env_id, max_episode_steps), run, argv=argv, executor="caller",
+        return run_node(lambda: BridgeNode(env_id, max_episode_steps, env_kwargs), run, argv=argv, executor="caller",
                         close=BridgeNode.close)
     except RosArgsError as e:
         raise BridgeError(str(e)) from None

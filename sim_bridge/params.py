@@ -25,6 +25,10 @@ from .perturb import DynamicsRanges, check_jitter, check_probability, check_rang
 
 Mode = Literal["lockstep", "realtime"]
 MODES: tuple[str, ...] = typing.get_args(Mode)
+Interface = Literal["qmlp", "robot"]
+INTERFACES: tuple[str, ...] = typing.get_args(Interface)
+CommandInterface = Literal["effort", "normalized"]
+COMMAND_INTERFACES: tuple[str, ...] = typing.get_args(CommandInterface)
 
 
 @dataclass(frozen=True)
@@ -32,6 +36,14 @@ class BridgeConfig:
     mode: Mode = "lockstep"
     """`lockstep`: publish an observation, wait for the action answering it, step (deterministic).
     `realtime`: step every env dt x rate_factor wall seconds with the latest action (zero-order hold)."""
+    interface: Interface = "qmlp"
+    """`qmlp`: /qmlp/observation out, /qmlp/action in. `robot`: the bridge plays a robot: /joint_states (and
+    /odom for a free base) out, one stamp per step, std_msgs/Float64MultiArray commands in on
+    /effort_controller/commands, each paired with the state it answers by its label `stamp_ns=<ns>`; the
+    stepping rules are the same (read-only)"""
+    command_interface: CommandInterface = "effort"
+    """robot interface: what a command's data holds, in the env's actuator order: `effort` (N m or N; the bridge
+    divides by the actuator gear) or `normalized` (the action, the env's units) (read-only)"""
     seed: int = 0
     """seed of the next episode; episode i after it is seeded seed + i (setting it restarts the sequence)"""
     episodes: int = 0
@@ -71,11 +83,13 @@ class BridgeConfig:
     """steps that one /qmlp/step_once call advances while paused"""
     wait_for_policy: bool = True
     """at start, wait until /qmlp/observation has a subscriber and /qmlp/action a publisher
-    (both modes), so the first observations are not lost to DDS discovery"""
+    (both modes), so the first observations are not lost to DDS discovery; interface robot: /joint_states
+    (and /odom) a subscriber, /effort_controller/commands a publisher, and a policy node that publishes
+    /qmlp/policy_status in state active"""
     wait_for_recorder: bool = False
     """at start, also wait until every per-step topic (/clock, /joint_states, /qmlp/observation,
-    /qmlp/step) has a subscriber besides the policy: set by `qmlp sim` when it records, so the
-    recording starts with the first message"""
+    /qmlp/step; robot: /odom for /qmlp/observation) has a subscriber besides the policy: set by `qmlp sim`
+    when it records, so the recording starts with the first message"""
     wait_for_event_subscribers: int = 0
     """at start, also wait until /qmlp/episode has this many subscribers: `qmlp sim` sets it so
     that its own monitor (and the recorder) hear every episode event of a short run"""
@@ -86,6 +100,10 @@ class BridgeConfig:
 
 
 FIELDS = {f.name: f for f in dataclasses.fields(BridgeConfig)}
+READ_ONLY = ("interface", "command_interface")
+"""BridgeConfig fields fixed at start (the node declares them read-only)"""
+OBSERVATION_PERTURBATIONS = ("obs_noise", "obs_latency_steps", "obs_latency_ms")
+"""perturbations of /qmlp/observation's vector, which the robot interface does not publish"""
 PERTURBATIONS = ("action_noise", "obs_noise", "obs_latency_steps", "action_latency_steps", "obs_latency_ms",
                  "action_latency_ms", "drop_prob", "period_jitter", "mass_scale", "friction_scale", "gear_scale",
                  "perturb_seed")
@@ -111,6 +129,8 @@ class StartParam:
 START_PARAMS = (
     StartParam("env", "string", "`--env`", "Gymnasium env id (read-only)"),
     StartParam("max_episode_steps", "int", "0", "time limit in steps, 0 = the env's own (read-only)"),
+    StartParam("env_kwargs", "string", "`--env-kwargs`", "the env's options as a JSON object, e.g. "
+               "`{\"include_cfrc_ext_in_observation\": false}` (`qmlp sim` passes the policy card's; read-only)"),
 )
 
 
@@ -315,6 +335,15 @@ def problems(cfg: BridgeConfig, env: EnvLimits) -> list[str]:
 
     if cfg.mode not in MODES:
         out.append(f"mode must be one of {', '.join(MODES)}, got {cfg.mode!r}")
+    if cfg.interface not in INTERFACES:
+        out.append(f"interface must be one of {', '.join(INTERFACES)}, got {cfg.interface!r}")
+    if cfg.command_interface not in COMMAND_INTERFACES:
+        out.append(f"command_interface must be one of {', '.join(COMMAND_INTERFACES)}, got {cfg.command_interface!r}")
+    if cfg.interface == "robot":
+        on = [k for k in OBSERVATION_PERTURBATIONS if getattr(cfg, k)]
+        if on:
+            out.append(f"{', '.join(on)} perturb /qmlp/observation's vector, which interface robot does not "
+                       "publish (it publishes the true state on /joint_states and /odom): leave them at 0 with it")
     if cfg.episodes < 0:
         out.append(f"episodes must be >= 0 (0 = forever), got {cfg.episodes}")
     if not (math.isfinite(cfg.rate_factor) and cfg.rate_factor > 0):

@@ -27,6 +27,16 @@ The held action (zero-order hold) is the one the last step applied, or the safe 
 episode's start. Each kind but `answer` is counted, under its name (`late`, `missing`,
 `watchdog`, `dropped`: the observation, counted when it is dropped).
 
+## Robot interface commands (`Stepper.on_command`)
+With `interface robot` actions come as std_msgs/Float64MultiArray on /effort_controller/commands,
+`data` in the env's actuator order; `layout.dim[0].label` is `stamp_ns=<ns>`, the stamp of the state
+(/joint_states, /odom) the command answers (`command_stamp`). With `command_interface effort` the
+data are efforts and the action is effort / actuator gear (exact for the integer gears of the
+supported envs); with `normalized` the data are the action. The action then goes through the table
+above: the same stale, late, rejected (wrong length, NaN, Inf), watchdog rules. A command whose
+label names no state (`stamp_ns=none`, the zero command a policy node sends at deactivate, or no
+label at all) is never applied and counted `unstamped` (the watchdog's safe action takes over).
+
 ## Realtime schedule
 Ticks on an absolute wall schedule: tick k of a schedule started at t0 is due at
 t0 + (k + u_k) x period, period = dt x rate_factor, u_k ~ U(-j, j) (period_jitter). A tick that
@@ -77,6 +87,21 @@ class Verdict(Enum):
     STALE = "stale"
     REJECTED = "rejected"
     TERMINAL = "terminal"
+    UNSTAMPED = "unstamped"
+    """a robot-interface command whose label names no state"""
+
+
+COMMAND_LABEL = "stamp_ns="
+"""the prefix of a robot-interface command's layout.dim[0].label: `stamp_ns=<ns>` or `stamp_ns=none`"""
+
+
+def command_stamp(label: str | None) -> int | None:
+    """The stamp (ns) of the state a robot-interface command answers, from its label `stamp_ns=<ns>`;
+    None for the zero command (`stamp_ns=none`) and for a missing or malformed label."""
+    if not label or not label.startswith(COMMAND_LABEL):
+        return None
+    digits = label[len(COMMAND_LABEL):]
+    return int(digits) if digits.isdigit() else None
 
 
 class Acceptance:
@@ -176,6 +201,8 @@ class Counters:
     dropped: int = 0
     stale: int = 0
     overruns: int = 0
+    unstamped: int = 0
+    """robot interface: commands whose label names no state (never applied)"""
 
 
 class ActionResult(NamedTuple):
@@ -188,10 +215,16 @@ class ActionResult(NamedTuple):
 class Stepper:
     """The bridge's state machine (module docstring); every method takes the wall time it happens at."""
 
-    def __init__(self, rule: ActionRule, dt: float, cfg: BridgeConfig | None = None, now: float = 0.0) -> None:
+    def __init__(self, rule: ActionRule, dt: float, cfg: BridgeConfig | None = None, now: float = 0.0,
+                 gears: Sequence[float] | None = None) -> None:
+        """`gears`: the actuator gears, in action order (robot interface, effort commands)."""
         self.rule = rule
         self.dt = dt
         self.cfg = cfg or BridgeConfig()
+        self.gears = None if gears is None else np.asarray(gears, dtype=np.float64)
+        if self.cfg.command_interface == "effort" and self.cfg.interface == "robot" and (
+                self.gears is None or not np.all(self.gears != 0)):
+            raise ValueError("effort commands need every actuator's gear (non-zero) to make the action")
         self.n = Counters()
         self.accept = Acceptance(self.cfg.mode)
         self.drop = Bernoulli(self.cfg.drop_prob)
@@ -272,7 +305,7 @@ class Stepper:
         return self.accept.obs_ns
 
     # --- actions --------------------------------------------------------------------------------
-    def on_action(self, stamp_ns: int, values: Sequence[float], now: float) -> ActionResult:
+    def on_action(self, stamp_ns: int, values: Sequence[float] | np.ndarray, now: float) -> ActionResult:
         """An action message answering observation `stamp_ns` arrived at `now`."""
         verdict = self.accept.judge(stamp_ns)
         if verdict is Verdict.TERMINAL:
@@ -294,6 +327,23 @@ class Stepper:
         else:
             self.latest, self.latest_new = (a, stamp_ns, clipped), True
         return ActionResult(Verdict.TAKEN, clipped)
+
+    def command_action(self, data: Sequence[float]) -> np.ndarray:
+        """The action a robot-interface command's data stand for: effort / gear (effort), or the data
+        (normalized, or a wrong length, which the action rule then rejects)."""
+        a = np.asarray(data, dtype=np.float64)
+        if self.cfg.command_interface == "effort" and self.gears is not None and a.shape == self.gears.shape:
+            return a / self.gears
+        return a
+
+    def on_command(self, label: str | None, data: Sequence[float], now: float) -> ActionResult:
+        """A robot-interface command (module docstring) arrived at `now`: its label's stamp and its data."""
+        stamp = command_stamp(label)
+        if stamp is None:
+            self.n.unstamped += 1
+            why = "the zero command" if label == COMMAND_LABEL + "none" else f"label {label!r}"
+            return ActionResult(Verdict.UNSTAMPED, reason=f"{why} names no state (expected {COMMAND_LABEL}<ns>)")
+        return self.on_action(stamp, self.command_action(data), now)
 
     # --- lockstep ---------------------------------------------------------------------------------
     def start_wait(self, now: float) -> None:

@@ -132,7 +132,11 @@ def markdown_table() -> str:
 
 
 def topic(name: str) -> TopicSpec:
+    """The spec of a loop topic (TOPICS) or, failing that, of a robot-interface topic (ROBOT_TOPICS)."""
     for t in TOPICS:
+        if t.name == name:
+            return t
+    for t in ROBOT_TOPICS:
         if t.name == name:
             return t
     raise KeyError(name)
@@ -147,8 +151,9 @@ def ns_to_seconds(ns: int) -> float:
 
 
 # --- the robot interface (issue 13): the standard topics a robot's drivers speak ------------------
-# Not in TOPICS: these are the policy node's `interface robot` topics (and, later, the bridge's
-# when it plays the robot); the README's robot-interface table is written from ROBOT_TOPICS.
+# Not in TOPICS: these are the policy node's `interface robot` topics, and the bridge's when it plays
+# the robot (its `interface robot`: /joint_states and /odom out, with the loop's QoS, commands in); the
+# README's robot-interface table is written from ROBOT_TOPICS.
 ODOM = "/odom"
 EFFORT_COMMANDS = "/effort_controller/commands"
 DIAGNOSTICS = "/diagnostics"

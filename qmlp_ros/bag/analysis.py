@@ -32,6 +32,14 @@ policy status) are shown next to them, so a disagreement is visible.
 | swaps | observation | where the new policy took over: its `since_stamp_ns`, as (episode, observation index; 0 = the reset observation, i = the one after step i) |
 | | effect | the first step that applied an action answering that observation or a later one: its index among all records, episode, step and stamp; delay_steps = effect step - (observation index + 1) |
 
+A bag of the robot interface (`qmlp sim --interface robot`: run metadata `interface robot`, or a
+bag with commands and no `/qmlp/observation`) is analysed the same way with the robot's topics in
+the observation's and the action's places: each `/joint_states` message is a state (the stamp is
+its id, as an observation's), each `/effort_controller/commands` message an action answering the
+state its label names (`stamp_ns=<ns>`, sim_bridge.stepper.command_stamp); commands whose label
+names no state (the zero command at the policy node's deactivate) are counted `unstamped` and
+paired with nothing. Latency is then from a state's to its command's recorder time.
+
 Sim stamps are integer nanoseconds on a grid of dt (the sim clock ticks once per step and
 reset), so stamp arithmetic is exact; dt is inferred from the step stamps.
 """
@@ -50,7 +58,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from sim_bridge import topics as T
-from sim_bridge.stepper import Acceptance, Verdict
+from sim_bridge.stepper import Acceptance, Verdict, command_stamp
 
 from .reader import BagError, iter_messages, read_run_metadata, read_summary
 
@@ -88,6 +96,16 @@ class Stamped(NamedTuple):
     values: tuple[float, ...]
 
 
+class RobotState(NamedTuple):
+    """A `/joint_states` message of a robot-interface run: what a robot policy node reads."""
+
+    log_ns: int
+    stamp_ns: int
+    names: tuple[str, ...]
+    position: tuple[float, ...]
+    velocity: tuple[float, ...]
+
+
 class JsonMessage(NamedTuple):
     log_ns: int
     value: dict[str, Any]
@@ -108,6 +126,14 @@ class RunRecords:
     """the run metadata record (read_run_metadata)"""
     counts: dict[str, int] = field(default_factory=dict)
     """messages per topic, from the bag's summary"""
+    interface: str = "qmlp"
+    """`robot`: observations are /joint_states' positions, actions /effort_controller/commands (module docstring)"""
+    joint_states: list[RobotState] = field(default_factory=list)
+    """robot interface: the states, in full"""
+    odoms: list[Stamped] = field(default_factory=list)
+    """robot interface: /odom as 13 values: position xyz, orientation xyzw, linear xyz, angular xyz (base frame)"""
+    unstamped_commands: int = 0
+    """robot interface: commands whose label names no state"""
 
 
 _JSON_TOPICS = {T.EPISODE: "episode_events", T.ACTIVE_POLICY: "active_policy", T.POLICY_STATUS: "policy_status",
@@ -117,10 +143,30 @@ _JSON_TOPICS = {T.EPISODE: "episode_events", T.ACTIVE_POLICY: "active_policy", T
 def read_records(bag: Path | str) -> RunRecords:
     """Decode the loop's topics of a bag (one pass); raises BagError for an unreadable bag."""
     out = RunRecords(metadata=read_run_metadata(bag), counts=read_summary(bag).counts())
-    wanted = [T.STEP, T.OBSERVATION, T.ACTION, *_JSON_TOPICS]
+    c = out.counts
+    robot = out.metadata.get("interface") == "robot" or (c.get(T.EFFORT_COMMANDS, 0) > 0 and not c.get(T.OBSERVATION))
+    out.interface = "robot" if robot else "qmlp"
+    wanted = [T.STEP, *((T.JOINT_STATES, T.ODOM, T.EFFORT_COMMANDS) if robot else (T.OBSERVATION, T.ACTION)),
+              *_JSON_TOPICS]
     for m in iter_messages(bag, topics=wanted):
         if m.topic == T.STEP:
             out.steps.append(step_record(m.log_time, m.msg))
+        elif m.topic == T.JOINT_STATES:
+            st = RobotState(m.log_time, T.stamp_to_ns(m.msg.header.stamp), tuple(m.msg.name), tuple(m.msg.position),
+                            tuple(m.msg.velocity))
+            out.joint_states.append(st)
+            out.observations.append(Stamped(st.log_ns, st.stamp_ns, st.position))
+        elif m.topic == T.ODOM:
+            p, o = m.msg.pose.pose.position, m.msg.pose.pose.orientation
+            v, w = m.msg.twist.twist.linear, m.msg.twist.twist.angular
+            out.odoms.append(Stamped(m.log_time, T.stamp_to_ns(m.msg.header.stamp),
+                                     (p.x, p.y, p.z, o.x, o.y, o.z, o.w, v.x, v.y, v.z, w.x, w.y, w.z)))
+        elif m.topic == T.EFFORT_COMMANDS:
+            stamp = command_stamp(m.msg.layout.dim[0].label if m.msg.layout.dim else "")
+            if stamp is None:
+                out.unstamped_commands += 1
+            else:
+                out.actions.append(Stamped(m.log_time, stamp, tuple(m.msg.data)))
         elif m.topic in (T.OBSERVATION, T.ACTION):
             values = m.msg.position if m.topic == T.OBSERVATION else m.msg.effort
             rec = Stamped(m.log_time, T.stamp_to_ns(m.msg.header.stamp), tuple(values))
@@ -496,6 +542,8 @@ def analyze_records(rec: RunRecords, bag: str = "") -> BagAnalysis:
                "orphans": len(p.orphans), "duplicates": len(p.duplicates),
                "stale": stale_actions(rec.observations, rec.actions, steps, mode, starts),
                "lag_steps": {str(k): lag_hist[k] for k in sorted(lag_hist)}}
+    if rec.interface == "robot":  # observations are /joint_states, actions /effort_controller/commands
+        pairing |= {"interface": "robot", "unstamped": rec.unstamped_commands}
 
     # --- loop rate and jitter ---------------------------------------------------------------------
     intervals = step_intervals_ns(steps)
@@ -522,7 +570,9 @@ def analyze_records(rec: RunRecords, bag: str = "") -> BagAnalysis:
     swaps = swap_points(active, steps, dt_ns)
 
     run = {"env": meta.get("env"), "mode": mode, "seed": meta.get("seed"), "policy": meta.get("policy"),
-           "dt_s": dt_ns / 1e9 if dt_ns else None, "rate_factor": rate_factor}
+           "dt_s": dt_ns / 1e9 if dt_ns else None, "rate_factor": rate_factor, "interface": rec.interface}
+    if rec.interface == "robot":
+        run["command_interface"] = meta.get("command_interface")
     return BagAnalysis(
         bag=bag, run=run, counts=dict(rec.counts), episodes=episodes, returns=return_stats(episodes),
         actions=action_stats(steps), latency_ms=latency_stats(lat),
@@ -579,11 +629,17 @@ def render(a: BagAnalysis) -> str:
         L.append(f"actions:  {act['n']} applied, dim {act['dim']}")
         for name in ("mean", "std", "min", "max"):
             L.append(f"  {name:<5} " + " ".join(f"{x:>8.3f}" for x in act[name]))
-    L.append("latency:  " + _lat(a.latency_ms) + " (observation to action, recorder times)")
+    robot = a.pairing.get("interface") == "robot"
+    if robot:
+        L.append(f"interface: robot (/joint_states in, /effort_controller/commands out, "
+                 f"{a.run.get('command_interface') or '-'} commands)")
+    what = ("state", "command") if robot else ("observation", "action")
+    L.append("latency:  " + _lat(a.latency_ms) + f" ({what[0]} to {what[1]}, recorder times)")
     L.append("          " + _lat(a.policy_latency_ms) + " (inside the policy node)")
     p = a.pairing
-    L.append(f"pairing:  {p['observations']} observations, {p['actions']} actions; unanswered {p['unanswered']}, "
-             f"stale {p['stale']}, duplicates {p['duplicates']}, orphans {p['orphans']}; lag steps "
+    unstamped = f", unstamped {p['unstamped']}" if robot else ""
+    L.append(f"pairing:  {p['observations']} {what[0]}s, {p['actions']} {what[1]}s; unanswered {p['unanswered']}, "
+             f"stale {p['stale']}, duplicates {p['duplicates']}, orphans {p['orphans']}{unstamped}; lag steps "
              + (", ".join(f"{k}: {n}" for k, n in p["lag_steps"].items()) or "-"))
     s = a.steps
     L.append(f"steps:    {s['n']}; late {s['late']}, watchdog {s['watchdog']}, clipped {s['clipped']}, "

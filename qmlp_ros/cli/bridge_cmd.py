@@ -18,6 +18,9 @@ def register(sub) -> None:
     p.add_argument("--env", default="HalfCheetah-v5", help="Gymnasium env id")
     p.add_argument("--max-episode-steps", type=int, default=0,
                    help="time limit in steps; 0 = the env's own")
+    p.add_argument("--env-kwargs", metavar="JSON", default="",
+                   help="the env's options as a JSON object, e.g. '{\"include_cfrc_ext_in_observation\": false}' "
+                        "(a policy card's env_kwargs; qmlp sim passes them)")
     add_ros_args(p)
     p.set_defaults(func=run)
 
@@ -28,6 +31,6 @@ def run(args: argparse.Namespace) -> int:
     if args.max_episode_steps < 0:
         raise CLIError(f"--max-episode-steps must be >= 0, got {args.max_episode_steps}")
     try:
-        return main(args.env, args.max_episode_steps, args.ros_args or [])
+        return main(args.env, args.max_episode_steps, args.ros_args or [], env_kwargs=args.env_kwargs)
     except BridgeError as e:
         raise CLIError(str(e)) from None

@@ -4,7 +4,8 @@ Runs `qmlp sim` (recorded) and what `qmlp eval` runs, for the same policy and se
 (episode i seeded SEED + i), and compares the per-episode returns to float tolerance. The
 bag is then replayed in-process step by step; if the two ever depart, it says where first:
 episode, step (0 = the reset observation), and which observation or action component, reward
-or flag. Exit status 0 with parity, 1 without.
+or flag. Exit status 0 with parity, 1 without. `--interface robot` runs the loop over the robot
+topics (/joint_states, /odom, /effort_controller/commands), the env made with the card's env_kwargs.
 """
 
 from __future__ import annotations
@@ -26,6 +27,11 @@ def register(sub) -> None:
     p.add_argument("--atol", type=float, default=1e-9, help="absolute tolerance (default 1e-9)")
     p.add_argument("--bag", help="keep the ROS run's bag here (default: a temporary directory, removed)")
     p.add_argument("--timeout", type=float, default=900.0, help="seconds before the ROS run counts as failed")
+    p.add_argument("--interface", choices=("qmlp", "robot"), default="qmlp",
+                   help="the loop's topics: qmlp (/qmlp/observation, /qmlp/action) or robot (/joint_states, /odom, "
+                        "/effort_controller/commands)")
+    p.add_argument("--command-interface", choices=("effort", "normalized"), default="effort",
+                   help="robot interface: commands as efforts (action x gear) or the action itself")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=run)
 
@@ -46,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     if args.bag and os.path.exists(args.bag) and os.listdir(args.bag):
         raise CLIError(f"bag directory {args.bag} exists and is not empty; choose another --bag")
     cfg = ParityConfig(args.policy, args.env, args.episodes, args.seed, args.max_episode_steps, args.bag,
-                       atol=args.atol, timeout=args.timeout)
+                       atol=args.atol, timeout=args.timeout, interface=args.interface,
+                       command_interface=args.command_interface)
     try:
         report = check_parity(cfg)
     except (PolicyFileError, EnvError, FileNotFoundError) as e:

@@ -116,8 +116,9 @@ def run(args: argparse.Namespace) -> int:
 
     bridge = bridge_of(args)
     try:
-        info = env_info(args.env)
         policy = args.policy or str(default_policy(args.env))
+        env_kwargs = card_env_kwargs(policy, args.env)
+        info = env_info(args.env, env_kwargs)
         pol = load_policy(policy, obs_dim=info.obs_dim, act_dim=info.act_dim, env_id=args.env)
     except (EnvError, FileNotFoundError, PolicyFileError) as e:
         raise CLIError(str(e)) from None
@@ -128,14 +129,19 @@ def run(args: argparse.Namespace) -> int:
     bag = None if args.no_record else (args.bag or default_bag_dir(args.env, policy))
     if bag and os.path.exists(bag) and os.listdir(bag):
         raise CLIError(f"bag directory {bag} exists and is not empty; choose another --bag")
+    if bridge.interface == "robot" and pol.card.obs_history > 1:
+        print(f"qmlp sim: warning: the policy sees an observation history ({pol.card.obs_history}); in the robot "
+              "interface no message marks an episode's start, so its history runs on across episodes (unlike "
+              "qmlp eval)", file=sys.stderr, flush=True)
     cfg = SimConfig(env=args.env, policy=os.path.abspath(policy), bridge=bridge, bag=bag, timeout=args.timeout,
-                    max_episode_steps=args.max_episode_steps, keep_going=args.keep_going)
+                    max_episode_steps=args.max_episode_steps, keep_going=args.keep_going, env_kwargs=env_kwargs)
     steps = args.max_episode_steps or info.max_episode_steps or 1000
     cfg = dataclasses.replace(cfg, **bag_space(args, bag, bridge.episodes, steps))
     if not args.json:
+        robot = f", robot interface ({bridge.command_interface} commands)" if bridge.interface == "robot" else ""
         print(f"qmlp sim: {args.env}, {pol.card.spec.kind} {pol.card.spec.algo} policy {policy} "
               f"(sha256 {pol.sha256[:12]}), {bridge.episodes} episode{'s' if bridge.episodes != 1 else ''}, "
-              f"{bridge.mode}, seed {bridge.seed}", flush=True)
+              f"{bridge.mode}, seed {bridge.seed}{robot}", flush=True)
 
     def on_episode(e: dict) -> None:
         if not args.json:
@@ -151,6 +157,15 @@ def run(args: argparse.Namespace) -> int:
     else:
         _summary(res)
     return 0 if res.ok else 1
+
+
+def card_env_kwargs(policy: str, env: str) -> dict:
+    """The env options on the policy's card (`qmlp train --env-kwargs`), for a run of the card's own env; {}
+    for another env (the options are that env's) or a card without them."""
+    from policies.policy_file import load_policy
+
+    card = load_policy(policy).card
+    return dict(card.env_kwargs or {}) if card.env_id == env else {}
 
 
 def warn_untrained(bridge, card, dt: float | None) -> list[str]:
@@ -193,10 +208,12 @@ def _summary(res) -> None:
     if res.steps_per_s:
         print(f"loop: {res.steps_per_s:,.0f} env steps/s")
     lat = res.policy_status.get("latency_ms")
-    if lat:
-        print("policy node, observation to action: " + ", ".join(f"{k} {v:.3f} ms" for k, v in lat.items()))
+    if lat:  # robot interface: from a joint state's arrival to its command's publication
+        what = "state to command" if res.policy_status.get("interface") == "robot" else "observation to action"
+        print(f"policy node, {what}: " + ", ".join(f"{k} {v:.3f} ms" for k, v in lat.items()))
     if res.bridge_status:
         keys = [k for k in ("watchdog", "late", "missing", "rejected", "clipped", "dropped") if k in res.bridge_status]
+        keys += ["unstamped"] * bool(res.bridge_status.get("unstamped"))  # robot commands that name no state
         if keys:
             print("bridge: " + ", ".join(f"{k} {res.bridge_status[k]}" for k in keys))
     if res.bag:
