@@ -38,7 +38,10 @@ def fake_run(d, actor: str, seed: int = 0):
 def test_levels_and_cells():
     assert levels_for(["action"])["action"] == (0.05, 0.1, 0.15, 0.2, 0.25)
     assert levels_for(["obs", "drop"], 1) == {"obs": (0.01,), "drop": (0.05,)}
-    assert set(LOOP_LEVELS) == {"action", "obs", "obs_latency", "action_latency", "drop"}
+    assert set(LOOP_LEVELS) == {"action", "obs", "obs_latency", "action_latency", "drop", "dynamics"}
+    dyn = Cell("r", "p", ENV, "td3", "mlp", 0, "dynamics", 0.2)
+    assert dyn.perturbations() == {"mass_scale": [0.8, 1.2], "friction_scale": [0.8, 1.2]}
+    assert dyn.name == "dynamics-0.2"
     with pytest.raises(ValueError, match="unknown perturbation kind 'wind'"):
         levels_for(["wind"])
     c = Cell("r", "p", ENV, "td3", "mlp", 0, "obs_latency", 2.0)
