@@ -5,6 +5,7 @@ Defaults are the paper's hyperparameters (paper appendix; the authors' TD3/SAC s
 
 from __future__ import annotations
 
+import json
 import types
 import typing
 from dataclasses import asdict, dataclass, field, replace
@@ -14,6 +15,8 @@ from dataclasses import asdict, dataclass, field, replace
 class TrainConfig:
     env: str = "HalfCheetah-v5"
     """Gymnasium env id with continuous actions (the paper's: Ant-v5, HalfCheetah-v5, Hopper-v5, Humanoid-v5, Walker2d-v5, BipedalWalker-v3)"""
+    env_kwargs: dict = field(default_factory=dict)
+    """the env's options, gymnasium.make(env, **env_kwargs), e.g. {"include_cfrc_ext_in_observation": false} for an Ant a robot's sensors can feed; recorded on the policy card, from which qmlp eval, qmlp sim and the bridge make the same env. `qmlp train --env-kwargs JSON` sets it"""
     algo: str = "td3"
     """td3 or sac"""
     actor: str = "qmlp"
@@ -104,16 +107,24 @@ class TrainConfig:
         from sim_bridge.params import check_train_perturbations
 
         check_train_perturbations(self.perturbations)  # ValueError in the flags' names (qmlp train rewrites them)
+        if not isinstance(self.env_kwargs, dict):
+            raise ValueError(f"--env-kwargs must be a JSON object (option -> value), got {self.env_kwargs!r}")
+        try:
+            json.dumps(self.env_kwargs)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"--env-kwargs must hold JSON values (they go into config.json and the card): {e}") from None
         return self
 
     def to_json_dict(self) -> dict:
-        """The config as config.json holds it: obs_history and perturbations only where they are set, so a
+        """The config as config.json holds it: obs_history, perturbations and env_kwargs only where they are set, so a
         run without them writes the config.json it wrote before they existed."""
         d = asdict(self)
         if self.obs_history == 1:
             d.pop("obs_history")
         if not self.perturbations:
             d.pop("perturbations")
+        if not self.env_kwargs:  # likewise: a run without env options writes the config.json it wrote before
+            d.pop("env_kwargs")
         return d
 
 
@@ -138,9 +149,9 @@ def typed_settings(values: dict) -> dict:
     hints = typing.get_type_hints(TrainConfig)
     out = {}
     for name, v in values.items():
-        if name == "perturbations":  # a mapping of the bridge's settings, checked by TrainConfig.check
+        if name in ("perturbations", "env_kwargs"):  # mappings (the bridge's settings; env options), checked by check
             if v is not None and not isinstance(v, dict):
-                raise ValueError(f"perturbations: expected a mapping of perturbation settings, got {v!r}")
+                raise ValueError(f"{name}: expected a mapping, got {v!r}")
             out[name] = None if v is None else dict(v)
             continue
         tp = hints[name]

@@ -72,8 +72,9 @@ def run_episodes(act: Callable[[np.ndarray], np.ndarray], core: SimCore, episode
 
 
 def evaluate(act, env_id: str, episodes: int = 10, seed: int = 0, action_noise: float = 0.0,
-             obs_noise: float = 0.0, core: SimCore | None = None, perturbations: dict | None = None) -> EvalResult:
-    """Deterministic evaluation of `act` on `env_id` (a fresh core unless one is passed).
+             obs_noise: float = 0.0, core: SimCore | None = None, perturbations: dict | None = None,
+             env_kwargs: dict | None = None) -> EvalResult:
+    """Deterministic evaluation of `act` on `env_id` (a fresh core unless one is passed), made with `env_kwargs`.
 
     `perturbations`: training's form (sim_bridge.params.check_train_perturbations, e.g. a card's
     `train_perturbations`), on top of which action_noise and obs_noise, when given, are set.
@@ -85,7 +86,7 @@ def evaluate(act, env_id: str, episodes: int = 10, seed: int = 0, action_noise: 
         kw = core_settings(check_train_perturbations(dict(perturbations or {})))
         kw["action_noise"] = action_noise or kw["action_noise"]
         kw["obs_noise"] = obs_noise or kw["obs_noise"]
-        core = SimCore(env_id, seed=seed, **kw)
+        core = SimCore(env_id, seed=seed, env_kwargs=dict(env_kwargs or {}) or None, **kw)
     try:
         return run_episodes(act, core, episodes, seed)
     finally:
@@ -97,7 +98,8 @@ def evaluate_policy_file(path: str | Path, env_id: str | None = None, episodes: 
                          action_noise: float = 0.0, obs_noise: float = 0.0,
                          perturbations: dict | None = None) -> EvalResult:
     """Evaluate a policy file on `env_id` (default: the env on its card), with the paper's noise
-    (and `perturbations` as `evaluate` takes them); with its observation history, if it has one.
+    (and `perturbations` as `evaluate` takes them); with its observation history, if it has one; the env
+    made with the card's env_kwargs when it is the card's env.
 
     Raises PolicyFileError for a bad file or one whose dims do not fit the env, EnvError for
     an env that cannot be made, ValueError for a negative noise sigma.
@@ -105,11 +107,12 @@ def evaluate_policy_file(path: str | Path, env_id: str | None = None, episodes: 
     from policies.policy_file import PolicyFileError, load_policy
     from sim_bridge.envs import env_info
 
-    card_env = load_policy(path).card.env_id if env_id is None else None
-    env_id = env_id or card_env
+    card = load_policy(path).card
+    env_id = env_id or card.env_id
     if not env_id:
         raise PolicyFileError(path, "its card names no env; pass one (--env ID)")
-    info = env_info(env_id)
+    env_kwargs = dict(card.env_kwargs or {}) if card.env_id == env_id else {}
+    info = env_info(env_id, env_kwargs)
     policy = load_policy(path, obs_dim=info.obs_dim, act_dim=info.act_dim, env_id=env_id)
     return evaluate(policy.policy(), env_id, episodes, seed, action_noise=action_noise, obs_noise=obs_noise,
-                    perturbations=perturbations)
+                    perturbations=perturbations, env_kwargs=env_kwargs)

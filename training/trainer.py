@@ -80,6 +80,18 @@ def train_streams_seed(seed: int, episode: int) -> int:
     return (int(seed) + 1) * 1_000_000 + int(episode)
 
 
+def card_layout_of(env: str, env_kwargs: dict) -> dict | None:
+    """The layout for the run's policy cards (sim_bridge.layouts.card_layout), once per run; None for an env
+    without one (refused for robot topics, or one whose layout cannot be derived): training goes on."""
+    from policies.layout import LayoutError
+    from sim_bridge.layouts import card_layout
+
+    try:
+        return card_layout(env, env_kwargs)
+    except LayoutError:
+        return None
+
+
 def actor_spec(cfg: TrainConfig, obs_dim: int, act_dim: int) -> ActorSpec:
     return ActorSpec.build(cfg.actor, obs_dim, act_dim, cfg.hidden, kappa=cfg.kappa, n_f=cfg.n_f, algo=cfg.algo,
                            obs_history=cfg.obs_history)
@@ -179,8 +191,9 @@ class Trainer:
         torch.set_num_threads(cfg.threads)
         self.runs: list[SeedRun] = []
         perturb = core_settings(cfg.perturbations)
+        env_kwargs = dict(cfg.env_kwargs) or None
         for s, d in zip(self.seeds, dirs, strict=True):
-            core = SimCore(cfg.env, seed=s, **perturb)  # ValueError for perturbations the env cannot take
+            core = SimCore(cfg.env, seed=s, env_kwargs=env_kwargs, **perturb)  # ValueError: perturbations the env can't take
             d.mkdir(parents=True, exist_ok=True)
             mid = (np.asarray(core.info.action_low) + np.asarray(core.info.action_high)) / 2
             self.runs.append(SeedRun(dataclasses.replace(cfg, seed=s), d, core,
@@ -193,8 +206,10 @@ class Trainer:
         gens = [r.gen for r in self.runs]
         self.agent = make_agent(cfg, self.spec, self.low, self.high, gens, self.seeds)
         self.buffer = ReplayBuffer(self.spec.input_dim, self.info.act_dim, cfg.buffer_size, gens)
-        self.eval_core = SimCore(cfg.env)
-        self.perturbed_core = SimCore(cfg.env, **perturb) if cfg.perturbations else None
+        self.eval_core = SimCore(cfg.env, env_kwargs=env_kwargs)
+        self.perturbed_core = SimCore(cfg.env, env_kwargs=env_kwargs, **perturb) if cfg.perturbations else None
+        self.layout = card_layout_of(cfg.env, cfg.env_kwargs)
+        """the observation layout every policy card of the run carries (None: the env has none)"""
         self.t = 0
         self._evaluated: tuple[int, list[EvalResult], list[EvalResult | None]] | None = None
         """(agent.updates, nominal results, perturbed results) of the last evaluation: unchanged actors need no second one"""
@@ -343,7 +358,8 @@ class Trainer:
         r = self.runs[k]
         card = PolicyCard(self.cfg.env, self.spec, self.info.action_low, self.info.action_high, init=self.cfg.init,
                           train_steps=self.t, seed=r.cfg.seed, eval_return=eval_return,
-                          train_perturbations=dict(self.cfg.perturbations))
+                          train_perturbations=dict(self.cfg.perturbations), layout=self.layout,
+                          env_kwargs=dict(self.cfg.env_kwargs))
         save_policy(r.run_dir / name, card, self.agent.actor_state_dict(k))
 
     def _checkpoint(self, k: int) -> None:

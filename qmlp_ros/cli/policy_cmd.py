@@ -40,12 +40,14 @@ def run_info(args: argparse.Namespace) -> int:
         d["obs_history"] = c.obs_history
         print_json(d)
         return 0
+    import json
+
     from policies.arch import total_parameters
 
     s = c.spec
     rows = [
         ("file", pol.path),
-        ("env", c.env_id),
+        ("env", c.env_id + (f" with {json.dumps(c.env_kwargs, sort_keys=True)}" if c.env_kwargs else "")),
         ("actor", f"{s.kind} ({s.algo.upper()}), n_h {s.hidden}, n_f {s.n_f}"
          + (f", kappa {s.kappa}" if s.kappa is not None else "") + f", init {c.init}"),
         ("parameters", f"{total_parameters(s):,}"),

@@ -35,7 +35,11 @@ def register(sub) -> None:
                    "networks, e.g. 0-4 or 0,2,7 (each seed's run directory as if run alone; replaces --seed)")
     p.add_argument("--preset", choices=tuple(PRESETS), help="fill --hidden/--kappa/--init: paper, the "
                    "paper's Table V; ablation, its ablation study (n_h 64, kappa 1.0 for every env; MLP 256)")
-    add_dataclass_args(p, TrainConfig, skip=("perturbations",))
+    add_dataclass_args(p, TrainConfig, skip=("perturbations", "env_kwargs"))
+    p.add_argument("--env-kwargs", metavar="JSON", dest="env_kwargs_json", help="the env's options as a JSON object, e.g. "
+                   "'{\"include_cfrc_ext_in_observation\": false}' (Ant-v5 as a robot's sensors can feed it): "
+                   "gymnasium.make(env, **options); in config.json and on the policy card, from which qmlp eval, "
+                   "qmlp sim and the bridge make the same env")
     add_perturbation_args(p.add_argument_group(
         "perturbations of the training env (the bridge's settings, sim_bridge.params; each evaluation also runs "
         "under them)"))
@@ -94,6 +98,12 @@ def resolve_config(args: argparse.Namespace):
         except ValueError as e:
             raise CLIError(str(e)) from None
     base["perturbations"] = perturbations_of(args)
+    from sim_bridge.envs import EnvError, parse_env_kwargs
+
+    try:
+        base["env_kwargs"] = parse_env_kwargs(args.env_kwargs_json, "--env-kwargs")
+    except EnvError as e:
+        raise CLIError(str(e)) from None
     try:
         return dataclass_from_args(TrainConfig, args, **base).resolved().check()
     except (TypeError, ValueError) as e:
@@ -137,6 +147,10 @@ def run_seeds(args: argparse.Namespace) -> int:
         results = train_seeds(cfg, seeds, run_dirs)
     except EnvError as e:
         raise CLIError(str(e)) from None
+    except TypeError as e:  # an option the env does not take
+        if not cfg.env_kwargs:
+            raise
+        raise CLIError(f"{cfg.env} does not take --env-kwargs {json.dumps(cfg.env_kwargs)}: {e}") from None
     except ValueError as e:
         raise CLIError(as_flags(str(e))) from None
     for r in results:
@@ -171,6 +185,10 @@ def run(args: argparse.Namespace) -> int:
         result = train(cfg, run_dir)
     except EnvError as e:
         raise CLIError(str(e)) from None
+    except TypeError as e:  # an option the env does not take (gymnasium.make passes --env-kwargs on)
+        if not cfg.env_kwargs:
+            raise
+        raise CLIError(f"{cfg.env} does not take --env-kwargs {json.dumps(cfg.env_kwargs)}: {e}") from None
     except ValueError as e:  # perturbations this env cannot take (dynamics on a non-MuJoCo env)
         raise CLIError(as_flags(str(e))) from None
     print(done_line(result))
