@@ -82,7 +82,10 @@ def timed_window(marks: list[tuple[int, float, float]], warmup: int, steps: int)
 def worker_ours(a) -> dict:
     import tempfile
 
-    from training.trainer import Trainer
+    try:
+        from training.trainer import Trainer
+    except ImportError:  # a checkout from before the two trainers became one (--baseline-code)
+        from training.loop import Trainer  # type: ignore[no-redef]
 
     cfg = ours_config(a.algo, a.actor, a.warmup, a.steps, a.buffer, threads=a.threads)
 
@@ -194,15 +197,16 @@ WORKERS = {"ours": worker_ours, "batched": worker_batched, "sb3": worker_sb3, "s
 
 
 # --- the driver ----------------------------------------------------------------------------
-def spawn(kind: str, **kw) -> subprocess.Popen:
+def spawn(kind: str, code: Path = ROOT, **kw) -> subprocess.Popen:
+    """A worker of this script, importing the project from the checkout `code` (this one by default)."""
     args = [sys.executable, __file__, "--worker", kind]
     for k, v in kw.items():
         if v is True:
             args.append(f"--{k.replace('_', '-')}")
         elif v is not False and v is not None:
             args += [f"--{k.replace('_', '-')}", str(v)]
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT, text=True)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONPATH=str(code))
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=code, text=True)
 
 
 def collect(p: subprocess.Popen) -> dict:
@@ -295,17 +299,19 @@ def whole_process(a, algos: list[str]) -> None:
                       flush=True)
     names = [s for s, _ in sides]
     print("| algo | " + " | ".join(f"{n} steps/s" for n in names) + " | ours / SB3 (ratio of medians) "
-          "| per-repeat ratios | ratio of steps/CPU-s |" + (" ours / baseline |" if a.baseline_code else ""))
-    print("|---" * (len(names) + 4 + bool(a.baseline_code)) + "|")
+          "| per-repeat ratios | ratio of steps/CPU-s | per-repeat ratios of steps/CPU-s |"
+          + (" ours / baseline (steps/s, steps/CPU-s) |" if a.baseline_code else ""))
+    print("|---" * (len(names) + 5 + bool(a.baseline_code)) + "|")
     for algo in algos:
         m = {n: med([r["steps_per_s"] for r in rows[(algo, n)]]) for n in names}
         mc = {n: med([r["steps_per_cpu_s"] for r in rows[(algo, n)]]) for n in names}
-        per = [o["steps_per_s"] / b["steps_per_s"] for o, b in zip(rows[(algo, "ours")], rows[(algo, "sb3")],
-                                                                      strict=True)]
+        pairs = list(zip(rows[(algo, "ours")], rows[(algo, "sb3")], strict=True))
+        per = ", ".join(f"{o['steps_per_s'] / b['steps_per_s']:.2f}" for o, b in pairs)
+        per_cpu = ", ".join(f"{o['steps_per_cpu_s'] / b['steps_per_cpu_s']:.2f}" for o, b in pairs)
         line = (f"| {algo} | " + " | ".join(f"{m[n]:.1f}" for n in names) + f" | {m['ours'] / m['sb3']:.2f}x | "
-                + ", ".join(f"{x:.2f}" for x in per) + f" | {mc['ours'] / mc['sb3']:.2f}x |")
+                + per + f" | {mc['ours'] / mc['sb3']:.2f}x | {per_cpu} |")
         if a.baseline_code:
-            line += f" {m['ours'] / m['baseline']:.2f}x |"
+            line += f" {m['ours'] / m['baseline']:.2f}x, {mc['ours'] / mc['baseline']:.2f}x |"
         print(line, flush=True)
 
 
@@ -328,7 +334,8 @@ def main() -> int:
                     "(0: skip it)")
     ap.add_argument("--process-repeats", type=int, default=None, help="repeats of it (default: --repeats)")
     ap.add_argument("--baseline-code", metavar="DIR",
-                    help="also time `qmlp train` from this checkout (e.g. an older commit) in the whole-process runs")
+                    help="also time this checkout of the project (e.g. an older commit: git archive) in the same "
+                    "runs, in-process and whole-process, for a before/after under the same load")
     # worker arguments
     ap.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
     ap.add_argument("--algo", default="td3", help=argparse.SUPPRESS)
@@ -358,31 +365,41 @@ def main() -> int:
         for rep in range(a.repeats):
             for algo in algos:
                 order = [("ours", "mlp"), ("sb3", "mlp")] + ([] if a.no_qmlp else [("ours", "qmlp")])
+                if a.baseline_code:
+                    order += [("baseline", "mlp")] + ([] if a.no_qmlp else [("baseline", "qmlp")])
                 if rep % 2:
                     order.reverse()
                 for kind, actor in order:
                     key = f"{algo} {kind} {actor}"
                     extra = {"sb3_threads": a.sb3_threads or a.threads} if kind == "sb3" else {"threads": a.threads}
-                    r = run_one(kind, algo=algo, actor=actor, **common, **extra)
+                    code = Path(a.baseline_code).resolve() if kind == "baseline" else ROOT
+                    r = run_one("ours" if kind == "baseline" else kind, code=code, algo=algo, actor=actor, **common,
+                                **extra)
                     rows.setdefault(key, []).append(r)
                     print(f"  repeat {rep + 1}  {key:18s} {r['steps_per_s']:7.1f} steps/s  "
                           f"{r['steps_per_cpu_s']:7.1f} steps/CPU-s  peak RSS {r['peak_rss_mb']:6.0f} MB", flush=True)
 
         print("\n## this project vs Stable-Baselines3 (medians; ratio of medians; steps/CPU-s: per second of the "
               "process's own CPU time)")
-        print("| algo | actor | this project steps/s | SB3 (MLP) steps/s | ratio | ratio of steps/CPU-s "
-              "| peak RSS ours / SB3 (MB) |")
-        print("|---|---|---|---|---|---|---|")
+        print("| algo | actor | code | steps/s | SB3 (MLP) steps/s | ratio | per-repeat ratios | ratio of steps/CPU-s "
+              "| per-repeat ratios of steps/CPU-s | peak RSS ours / SB3 (MB) |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
         for algo in algos:
             sb3_rows = rows[f"{algo} sb3 mlp"]
             sb3, sb3_cpu = med([r["steps_per_s"] for r in sb3_rows]), med([r["steps_per_cpu_s"] for r in sb3_rows])
             sb3_rss = med([r["peak_rss_mb"] for r in sb3_rows])
-            for actor in ["mlp"] + ([] if a.no_qmlp else ["qmlp"]):
-                ours_rows = rows[f"{algo} ours {actor}"]
-                ours, cpu = med([r["steps_per_s"] for r in ours_rows]), med([r["steps_per_cpu_s"] for r in ours_rows])
-                rss = med([r["peak_rss_mb"] for r in ours_rows])
-                print(f"| {algo} | {actor} | {ours:.1f} | {sb3:.1f} | {ours / sb3:.2f}x | {cpu / sb3_cpu:.2f}x "
-                      f"| {rss:.0f} / {sb3_rss:.0f} |")
+            for kind in ["ours"] + (["baseline"] if a.baseline_code else []):
+                for actor in ["mlp"] + ([] if a.no_qmlp else ["qmlp"]):
+                    ours_rows = rows[f"{algo} {kind} {actor}"]
+                    ours = med([r["steps_per_s"] for r in ours_rows])
+                    cpu = med([r["steps_per_cpu_s"] for r in ours_rows])
+                    rss = med([r["peak_rss_mb"] for r in ours_rows])
+                    per = ", ".join(f"{o['steps_per_s'] / b['steps_per_s']:.2f}"
+                                    for o, b in zip(ours_rows, sb3_rows, strict=True))
+                    per_cpu = ", ".join(f"{o['steps_per_cpu_s'] / b['steps_per_cpu_s']:.2f}"
+                                        for o, b in zip(ours_rows, sb3_rows, strict=True))
+                    print(f"| {algo} | {actor} | {'this' if kind == 'ours' else 'baseline'} | {ours:.1f} | {sb3:.1f} "
+                          f"| {ours / sb3:.2f}x | {per} | {cpu / sb3_cpu:.2f}x | {per_cpu} | {rss:.0f} / {sb3_rss:.0f} |")
 
     if a.process_steps != "0":
         whole_process(a, algos)
