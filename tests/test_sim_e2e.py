@@ -122,3 +122,31 @@ def test_sigint_gives_finished_bag(ros_domain, tmp_path):
     assert summary.counts()[T.STEP] > 0
     assert (bag / "metadata.yaml").is_file()
     assert read_run_metadata(bag)["recorded_counts"][T.STEP] == summary.counts()[T.STEP]
+
+
+@pytest.mark.timeout(200)
+def test_sim_robot_interface_summary_and_bag_analyze_agree(ros_domain, tmp_path):
+    """`qmlp sim --interface robot`: the loop over /joint_states and /effort_controller/commands alone (no
+    /qmlp/observation or /qmlp/action in the bag), and what its summary prints is what `qmlp bag analyze` finds."""
+    pol = random_policy(tmp_path / "p.safetensors", seed=3)
+    bag = tmp_path / "bag"
+    r = sim(tmp_path, "--policy", str(pol), "--episodes", "2", "--max-episode-steps", "80", "--bag", str(bag),
+            "--interface", "robot")
+    assert r.returncode == 0, r.stdout + r.stderr
+    out = r.stdout
+    assert "robot interface (effort commands)" in out and "policy node, state to command: p50" in out
+    assert "bridge: watchdog 0, late 0, missing 0, rejected 0, clipped 0, dropped 0" in out
+    printed = [float(line.split("return")[1].split()[0]) for line in out.splitlines() if "episode " in line
+               and ": return" in line]
+    counts = message_counts(bag)
+    assert counts[T.JOINT_STATES] == counts[T.CLOCK] == 162 and T.OBSERVATION not in counts
+    assert counts[T.EFFORT_COMMANDS] == 162 + 1  # every state answered, and the zero command at deactivate
+    a = subprocess.run(qmlp_cmd("bag", "analyze", str(bag), "--json"), capture_output=True, text=True, timeout=60)
+    assert a.returncode == 0, a.stderr
+    d = json.loads(a.stdout)
+    assert [round(e["return"], 2) for e in d["episodes"]] == pytest.approx(printed, abs=0.006)
+    assert d["run"]["interface"] == "robot" and d["run"]["command_interface"] == "effort"
+    assert d["pairing"]["unanswered"] == 0 and d["pairing"]["answered"] == 162 and d["steps"]["watchdog"] == 0
+    assert d["latency_ms"]["p50"] > 0 and d["policy_latency_ms"]["p50"] > 0
+    text = subprocess.run(qmlp_cmd("bag", "analyze", str(bag)), capture_output=True, text=True, timeout=60).stdout
+    assert "162 states, 162 commands" in text and "unstamped 1" in text and "(state to command, recorder times)" in text

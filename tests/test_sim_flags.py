@@ -124,3 +124,41 @@ def test_bad_values_are_refused_by_the_bridges_rules_naming_the_flag(argv, messa
         return
     limits = EnvLimits(6, (-1.0,) * 6, (1.0,) * 6, 0.05, True)
     assert any(message in sim_cmd.as_flags(p) for p in problems(bridge, limits))
+
+
+def test_robot_interface_flags_start_the_robot_loop():
+    """--interface robot: the bridge plays the robot, the policy node runs its robot interface (autostart, on the
+    sim clock, the same command interface); the env's options from the card reach the bridge; the metadata says it."""
+    bridge = sim_cmd.bridge_of(sim_args("--interface", "robot", "--command-interface", "normalized"))
+    assert (bridge.interface, bridge.command_interface) == ("robot", "normalized")
+    cfg = SimConfig("Ant-v5", "p.safetensors", bridge=bridge, bag="b",
+                    env_kwargs={"include_cfrc_ext_in_observation": False})
+    argv = part_commands(cfg, {})
+    node = argv["policy_node"]
+    assert node[node.index("--interface") + 1] == "robot" and "--autostart" in node
+    assert node[node.index("--command-interface") + 1] == "normalized"
+    assert "use_sim_time:=true" in node and "max_state_age_s:=1000000.0" in node  # lockstep: no age
+    assert "--wait-for-action-subscribers" not in node and "--env" not in node
+    heard, _ = bridge_heard(cfg)
+    assert (heard.interface, heard.command_interface) == ("robot", "normalized")
+    b = argv["bridge"]
+    assert json.loads(b[b.index("--env-kwargs") + 1]) == {"include_cfrc_ext_in_observation": False}
+    meta = run_metadata(cfg)
+    assert (meta["interface"], meta["command_interface"]) == ("robot", "normalized")
+    assert json.loads(meta["env_kwargs"]) == {"include_cfrc_ext_in_observation": False}
+    realtime = part_commands(SimConfig("HalfCheetah-v5", "p", bridge=sim_cmd.bridge_of(
+        sim_args("--interface", "robot", "--mode", "realtime"))), {})["policy_node"]
+    assert not any(a.startswith("max_state_age_s") for a in realtime)  # realtime: the age means what it means
+    plain = SimConfig("HalfCheetah-v5", "p.safetensors", bag="b")  # the qmlp interface: as before
+    assert "interface" not in run_metadata(plain) and "--env-kwargs" not in part_commands(plain, {})["bridge"]
+    with pytest.raises(SystemExit):
+        sim_args("--interface", "ros")
+
+
+def test_robot_interface_refuses_observation_perturbations_naming_the_flags():
+    from sim_bridge.params import EnvLimits, problems
+
+    bridge = sim_cmd.bridge_of(sim_args("--interface", "robot", "--obs-noise", "0.1"))
+    bad = problems(bridge, EnvLimits(6, (-1.0,) * 6, (1.0,) * 6, 0.05, True))
+    assert sim_cmd.as_flags(bad[0]).startswith("--obs-noise perturb /qmlp/observation's vector, which --interface "
+                                               "robot does not publish")
