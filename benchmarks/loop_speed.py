@@ -5,6 +5,8 @@ A benchmark, not a test. Four measurements, one after another, in a ROS domain o
   ros-record   `qmlp sim` lockstep with the recorder: bridge + policy node + recorder processes
   ros-bare     the same without the recorder (--no-bare skips it)
   realtime-10x `qmlp sim --mode realtime --rate-factor 0.1` recorded: period = dt / 10 (5 ms)
+  robot-record `qmlp sim --interface robot` lockstep with the recorder: the same loop over the robot topics
+               (/joint_states in, /effort_controller/commands out, effort commands; --no-robot skips it)
   backends     the policy node alone with `backend numpy` and `backend onnxruntime` (the same policy,
                exported with `qmlp export --onnx`): its own observation-to-action time, the round
                trip from an in-process publisher, and the actor's forward in-process, per backend
@@ -94,14 +96,15 @@ def in_process(policy: Path, steps: int) -> dict:
 
 # --- through ROS -----------------------------------------------------------------------------
 def ros_run(policy: Path, tmp: Path, name: str, episodes: int, record: bool, mode: str = "lockstep",
-            rate_factor: float = 1.0, max_steps: int = 1000) -> dict:
+            rate_factor: float = 1.0, max_steps: int = 1000, interface: str = "qmlp") -> dict:
     from qmlp_ros.bag.analysis import analyze
     from qmlp_ros.launcher import SimConfig, bridge_config, run_sim
     from sim_bridge import topics as T
 
     bag = tmp / name if record else None
     res = run_sim(SimConfig(env=ENV, policy=str(policy),
-                            bridge=bridge_config(episodes=episodes, mode=mode, rate_factor=rate_factor),
+                            bridge=bridge_config(episodes=episodes, mode=mode, rate_factor=rate_factor,
+                                                 interface=interface),
                             bag=str(bag) if bag else None, max_episode_steps=max_steps, timeout=600,
                             log_dir=str(tmp / f"{name}-logs")))
     out = {"ok": res.ok, "failures": res.failures, "steps_per_s_bridge": res.steps_per_s,
@@ -120,9 +123,12 @@ def ros_run(policy: Path, tmp: Path, name: str, episodes: int, record: bool, mod
     obs_sent = st.get("steps", 0) + n_eps - st.get("dropped", 0)
     sent = {T.STEP: st.get("steps"), T.OBSERVATION: obs_sent, T.CLOCK: st.get("steps", 0) + n_eps,
             T.JOINT_STATES: st.get("steps", 0) + n_eps, T.ACTION: ps.get("actions")}
+    if interface == "robot":  # the robot topics instead (the policy status counts states and commands)
+        sent = {T.STEP: st.get("steps"), T.CLOCK: st.get("steps", 0) + n_eps, T.JOINT_STATES: obs_sent,
+                T.EFFORT_COMMANDS: ps.get("commands", 0) + ps.get("zero_commands", 0)}
     out["messages"] = {t: {"sent": s, "recorded": c.get(t, 0), "lost": (s - c.get(t, 0)) if s is not None else None}
                        for t, s in sent.items()}
-    out["policy_received_observations"] = ps.get("observations")
+    out["policy_received_observations"] = ps.get("states" if interface == "robot" else "observations")
     out["bag_latency_ms"] = {k: a.latency_ms[k] for k in ("p50", "p95", "p99", "max")} if a.latency_ms else None
     out["steps_per_s_bag"] = a.loop["steps_per_s"]
     out["watchdog_steps_in_bag"] = a.steps["watchdog"]
@@ -263,7 +269,7 @@ def render(r: dict) -> str:
     L.append(f"{'run':<14} {'steps/s':>9} {'steps/s':>9}   {'obs->action ms p50/p95/p99/max':<34} {'':<34}")
     L.append(f"{'':<14} {'(bridge)':>9} {'(bag)':>9}   {'policy node':<34} {'bag (recorder times)':<34}")
     L.append(f"{'in-process':<14} {ip['steps_per_s']:>9,.0f} {'':>9}   {fmt_lat(ip['forward_ms']) + ' (forward)':<34}")
-    for name in ("ros_record", "ros_bare", "realtime_10x"):
+    for name in ("ros_record", "ros_bare", "realtime_10x", "robot_record"):
         x = r.get(name)
         if not x:
             continue
@@ -271,7 +277,7 @@ def render(r: dict) -> str:
         sps = f"{x['steps_per_s_bridge']:,.0f}" if x.get("steps_per_s_bridge") else "-"
         L.append(f"{name:<14} {sps:>9} {bag_sps:>9}   {fmt_lat(x['policy_latency_ms']):<34} "
                  f"{fmt_lat(x.get('bag_latency_ms')):<34}")
-    for name in ("ros_record", "realtime_10x"):
+    for name in ("ros_record", "realtime_10x", "robot_record"):
         x = r.get(name)
         if x and "messages" in x:
             L.append("")
@@ -302,7 +308,16 @@ def check_targets(r: dict) -> dict:
     p99 = (rec.get("policy_latency_ms") or {}).get("p99")
     t[f"policy node p99 <= {TARGETS['policy_p99_ms']} ms"] = (p99 is not None and p99 <= TARGETS["policy_p99_ms"],
                                                               f"{p99:.3f} ms" if p99 is not None else "-")
-    lost = sum((m["lost"] or 0) for x in (rec, r.get("realtime_10x") or {}) for m in x.get("messages", {}).values())
+    robot = r.get("robot_record")
+    if robot:
+        sps = robot.get("steps_per_s_bridge") or 0
+        t[f"robot interface lockstep with recording >= {TARGETS['ros_lockstep_steps_per_s']:,.0f} steps/s"] = (
+            sps >= TARGETS["ros_lockstep_steps_per_s"], f"{sps:,.0f}")
+        p99 = (robot.get("policy_latency_ms") or {}).get("p99")
+        t[f"robot interface: policy node state to command p99 <= {TARGETS['policy_p99_ms']} ms"] = (
+            p99 is not None and p99 <= TARGETS["policy_p99_ms"], f"{p99:.3f} ms" if p99 is not None else "-")
+    lost = sum((m["lost"] or 0) for x in (rec, r.get("realtime_10x") or {}, robot or {})
+               for m in x.get("messages", {}).values())
     t["zero recorded messages lost"] = (lost == 0, f"{lost} lost")
     rt_run = r.get("realtime_10x") or {}
     own = (rt_run.get("bridge_period_error_ms") or {}).get("within_1ms")
@@ -323,6 +338,8 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=3, help="1000-step episodes per lockstep ROS run (default 3)")
     ap.add_argument("--realtime-steps", type=int, default=1000, help="steps of the realtime run (default 1000)")
     ap.add_argument("--no-bare", action="store_true", help="skip the lockstep run without the recorder")
+    ap.add_argument("--no-robot", action="store_true", help="skip the robot-interface lockstep run")
+    ap.add_argument("--no-realtime", action="store_true", help="skip the realtime run")
     ap.add_argument("--backend-steps", type=int, default=2000,
                     help="observations per policy-node backend (default 2000; 0 skips the section)")
     ap.add_argument("--only-backends", action="store_true", help="run the policy-node backends section alone")
@@ -346,8 +363,11 @@ def main() -> int:
         r["ros_record"] = ros_run(policy, tmp, "ros_record", args.episodes, record=True)
         if not args.no_bare:
             r["ros_bare"] = ros_run(policy, tmp, "ros_bare", args.episodes, record=False)
-        r["realtime_10x"] = ros_run(policy, tmp, "realtime_10x", 1, record=True, mode="realtime", rate_factor=0.1,
-                                    max_steps=args.realtime_steps)
+        if not args.no_realtime:
+            r["realtime_10x"] = ros_run(policy, tmp, "realtime_10x", 1, record=True, mode="realtime",
+                                        rate_factor=0.1, max_steps=args.realtime_steps)
+        if not args.no_robot:
+            r["robot_record"] = ros_run(policy, tmp, "robot_record", args.episodes, record=True, interface="robot")
         if args.backend_steps:
             r["backends"] = backends(policy, tmp, args.backend_steps)
     r["targets"] = check_targets(r)

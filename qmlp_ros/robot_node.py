@@ -13,7 +13,7 @@ Topics
 |---|---|---|---|---|
 | /joint_states | sensor_msgs/JointState | state (reliable or, `state_qos`, best effort; keep last 10) | in | the robot's |
 | /odom (free-base layouts only) | nav_msgs/Odometry | state | in | with each joint state, same stamp |
-| /effort_controller/commands | std_msgs/Float64MultiArray | command (reliable, keep last 10) | out | one per state acted on, only while active |
+| /effort_controller/commands | std_msgs/Float64MultiArray | command (reliable; this writer keeps last 5000) | out | one per state acted on, only while active |
 | /clock (with use_sim_time) | rosgraph_msgs/Clock | best effort | in | the sim's |
 | /qmlp/active_policy | std_msgs/String (JSON) | latched | out | on configure and every swap |
 | /qmlp/policy_status | std_msgs/String (JSON) | latched | out | 1 Hz, on every transition, at exit |
@@ -94,7 +94,9 @@ subscriptions alone (sim_bridge.ros_process.Pump); lifecycle and parameter servi
 the status timer run in the executor's thread. The timer is not an rclpy timer for that
 reason: an rclpy timer would share the executor's thread with swap validation (tens of ms) and
 the services. Commands are published under a lock that deactivate takes too, so no command
-follows the zero command.
+follows the zero command. With use_sim_time that /clock subscription also sets the node's ROS
+clock, in place of rclpy's own time source subscription (which would run every /clock message
+through the executor's thread); the status timer runs on the steady clock: 1 Hz of wall time.
 """
 
 from __future__ import annotations
@@ -108,6 +110,8 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
+from rclpy.clock import Clock as RclpyClock
+from rclpy.clock import ClockType
 from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
@@ -214,7 +218,7 @@ class RobotPolicyNode(LifecycleNode):
         best_effort = get("state_qos").value == "best_effort"
         self._state_qos = topics.robot_qos("state", best_effort=best_effort)
         self.command_pub = self.create_lifecycle_publisher(Float64MultiArray, get("commands_topic").value,
-                                                           topics.robot_qos("command"))
+                                                           topics.robot_qos("command", writer=True))
         self.active_pub = self.create_publisher(String, topics.ACTIVE_POLICY, topics.qos("latched"))
         self.status_pub = self.create_publisher(String, topics.POLICY_STATUS, topics.qos("latched"))
         self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.robot_qos("diagnostics"))
@@ -232,7 +236,11 @@ class RobotPolicyNode(LifecycleNode):
         self._cmd = Float64MultiArray()
         self._dim = MultiArrayDimension()
         self._cmd.layout.dim = [self._dim]
-        self.create_timer(1.0, self.publish_status)
+        # 1 Hz of wall time: on the node's clock (sim time with use_sim_time) a lockstep sim at 25x real time
+        # made it 25 Hz, each a status and a diagnostics message built in the executor's thread
+        self.create_timer(1.0, self.publish_status, clock=RclpyClock(clock_type=ClockType.STEADY_TIME))
+        if self.sim_time:
+            self._take_over_time_source()
         self.add_on_set_parameters_callback(self.on_set_parameters)
         self.publish_status()
         if get("autostart").value:
@@ -333,8 +341,20 @@ class RobotPolicyNode(LifecycleNode):
             return self._sim_now_ns if self._sim_now_ns is not None else 0
         return self.get_clock().now().nanoseconds
 
+    def _take_over_time_source(self) -> None:
+        """With use_sim_time, rclpy's time source subscribes to /clock in the executor's thread: a Python
+        callback through the executor for every step (measured: +0.35-0.45 ms of CPU per step of a lockstep
+        sim, as much as the rest of the node). The control thread takes /clock anyway, so it feeds the node's
+        ROS clock (on_clock) and that subscription goes (rclpy private: Node._time_source, TimeSource._clock_sub;
+        pinned in tests/test_bridge_robot.py)."""
+        ts = self._time_source
+        if ts._clock_sub is not None:
+            self.destroy_subscription(ts._clock_sub)
+            ts._clock_sub = None
+
     def on_clock(self, msg: Clock) -> None:
         self._sim_now_ns = topics.stamp_to_ns(msg.clock)
+        self._time_source.clock_callback(msg)  # the node's ROS clock (use_sim_time), as rclpy's own callback sets it
         self._maybe_tick(self._sim_now_ns)
 
     def on_joint_states(self, msg: JointState) -> None:

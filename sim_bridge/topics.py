@@ -164,7 +164,10 @@ ROBOT_QOS_DOC = {
              "sensor-data (best-effort) QoS set the policy node's `state_qos` to best_effort. Older states "
              "are of no use to a controller, so the reader keeps only 10",
     "command": "reliable, volatile, keep last 10: what a forward_command_controller subscribes with (the "
-               "system default QoS); a reliable writer matches reliable and best-effort readers",
+               "system default QoS); a reliable writer matches reliable and best-effort readers. The policy node's "
+               "writer keeps the last 5000, as the loop's writers do (depth is no part of QoS matching): with depth "
+               "10 a recorder held up for 10 ms at lockstep rates lost commands (354 of 1,002 on a loaded 2-core "
+               "machine)",
     "diagnostics": "reliable, volatile, keep last 10: what diagnostic_aggregator, rqt_robot_monitor and "
                    "Foxglove read",
 }
@@ -182,15 +185,20 @@ ROBOT_TOPICS = (
 )
 
 
-def robot_qos(kind: str, best_effort: bool = False):
-    """The rclpy QoSProfile for a ROBOT_QOS_DOC key; `best_effort=True` for a best-effort state reader."""
+ROBOT_WRITER_DEPTH = 5000
+"""history of the policy node's command writer (robot_qos(..., writer=True)): what it can resend to a late reader"""
+
+
+def robot_qos(kind: str, best_effort: bool = False, writer: bool = False):
+    """The rclpy QoSProfile for a ROBOT_QOS_DOC key; `best_effort=True` for a best-effort state reader;
+    `writer=True` for the policy node's command writer (ROBOT_WRITER_DEPTH: see ROBOT_QOS_DOC's command)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     if kind not in ROBOT_QOS_DOC:
         raise KeyError(kind)
     reliability = ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=reliability,
-                      durability=DurabilityPolicy.VOLATILE)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=ROBOT_WRITER_DEPTH if writer else 10,
+                      reliability=reliability, durability=DurabilityPolicy.VOLATILE)
 
 
 def robot_markdown_table() -> str:

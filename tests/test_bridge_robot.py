@@ -244,3 +244,27 @@ def test_a_bad_start_is_one_line(procs):
     assert b.wait(30) == 2 and "env_kwargs must be a JSON object" in b.output()
     b = bridge(procs, ENV, 10, "noise", obs_noise=0.1)
     assert b.wait(30) == 2 and "perturb /qmlp/observation" in b.output()
+
+
+def test_rclpy_time_source_private_api_the_robot_node_uses(ros_domain):
+    """robot_node._take_over_time_source: Node._time_source, TimeSource._clock_sub (made for use_sim_time) and
+    TimeSource.clock_callback, which sets the node's ROS clock."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rosgraph_msgs.msg import Clock
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=ros_domain)
+    try:
+        node = rclpy.create_node("pin", context=ctx, parameter_overrides=[Parameter("use_sim_time", value=True)])
+        ts = node._time_source
+        assert ts._clock_sub is not None
+        node.destroy_subscription(ts._clock_sub)
+        ts._clock_sub = None
+        msg = Clock()
+        msg.clock.sec, msg.clock.nanosec = 12, 500
+        ts.clock_callback(msg)
+        assert node.get_clock().now().nanoseconds == 12_000_000_500
+        node.destroy_node()
+    finally:
+        ctx.try_shutdown()
