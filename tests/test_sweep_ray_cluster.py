@@ -168,11 +168,16 @@ def test_a_run_whose_node_dies_resumes_from_its_last_synced_checkpoint(cluster, 
     assert not list(storage.rglob("*.part"))
 
 
+# long enough that the driver is still running when the test's SIGINT comes, on a loaded machine too (1,000
+# steps finished within the test's reaction time under load 8)
+CTRL_C_STEPS = 4000
+
+
 def test_ctrl_c_on_the_driver_cancels_and_the_same_command_resumes(cluster, children, tmp_path):
     """SIGINT once a run has synced a checkpoint: the driver cancels its tasks and exits 130; the same
     command resumes that run from the storage and finishes the sweep, every evaluation once."""
     config = tmp_path / "ctrl-c.yaml"
-    config.write_text(TINY.read_text().replace("steps: 400", "steps: 1000"))
+    config.write_text(TINY.read_text().replace("steps: 400", f"steps: {CTRL_C_STEPS}"))
     storage = tmp_path / "storage"
     args = ("sweep", str(config), "--backend", "ray", "--address", cluster.head.address, "--storage", str(storage))
     log = tmp_path / "sweep.log"
@@ -186,15 +191,15 @@ def test_ctrl_c_on_the_driver_cancels_and_the_same_command_resumes(cluster, chil
     assert sweep.returncode == 130, out
     assert "interrupted: cancelling" in out and "cancelled (the same command resumes them)" in out, out
     steps = {n: synced_step(storage, n) for n in RUNS}
-    assert any(s is not None and s < 1000 for s in steps.values()), steps
+    assert any(s is not None and s < CTRL_C_STEPS for s in steps.values()), steps
     again_log = tmp_path / "again.log"
     again = finish(qmlp(children, *args, log=again_log), again_log, 240)
     assert "2 of 2 runs finished" in again, again
     for name, step in steps.items():
-        if step is not None and step < 1000:  # resumed from (at least) the checkpoint it had synced
+        if step is not None and step < CTRL_C_STEPS:  # resumed from (at least) the checkpoint it had synced
             resumed = re.search(rf"started  {name} on {LOOPBACK} \(node \w+\), resuming at step ([\d,]+)", again)
             assert resumed and int(resumed[1].replace(",", "")) >= step, again
-        assert [r["step"] for r in read_progress(storage / name / "progress.csv")] == list(range(0, 1001, 200))
+        assert [r["step"] for r in read_progress(storage / name / "progress.csv")] == list(range(0, CTRL_C_STEPS + 1, 200))
     for node in cluster.nodes:  # the cancelled attempts' scratch directories went when a task next started there
         if node.proc.poll() is None:
             assert not any(node.scratch.iterdir()), f"{node.name} kept a scratch directory"

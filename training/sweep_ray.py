@@ -259,7 +259,9 @@ def run_ray(todo: list[Planned], storage: Storage, *, address: str | None = None
                     st.step = ev[2]
                     continue
                 _, name, attempt, node, scratch, step, _ = ev
-                st.attempts, st.status = max(st.attempts, attempt), "running"
+                st.attempts = max(st.attempts, attempt)
+                if st.status != "cancelled":  # a start heard after Ctrl-C cancelled the run stays cancelled
+                    st.status = "running"
                 st.started = st.started or time.time()  # the driver's clock, as for `ended`
                 st.step = step if step is not None else st.step
                 where = "new" if step is None else f"resuming at step {step:,}"
