@@ -270,9 +270,14 @@ def test_bad_input_is_counted_never_acted_on(procs, robot_factory, tmp_path):
     for kind in expected:
         assert f"({kind}: 1 so far)" in out, (kind, out[-3000:])
     # /diagnostics said so: a WARN naming the problems in the period they came
-    warn = [d for d in robot.diagnostics if d.level == bytes([D.WARN]) and "rejected missing joint" in d.message]
-    assert warn and warn[0].name == "policy_node: policy", [(d.level, d.message) for d in robot.diagnostics]
-    assert {kv.key: kv.value for kv in robot.diagnostics[-1].values}["withheld_stale"] == "1"
+    # (1 Hz, published apart from the status: wait for the first that counts them all, on a loaded machine too)
+    def warned():
+        return [d for d in robot.diagnostics if d.level == bytes([D.WARN]) and "rejected missing joint" in d.message]
+
+    robot.wait(warned, 10, "a /diagnostics WARN naming the missing joint")
+    assert warned()[0].name == "policy_node: policy", [(d.level, d.message) for d in robot.diagnostics]
+    robot.wait(lambda: {kv.key: kv.value for kv in robot.diagnostics[-1].values}["withheld_stale"] == "1", 10,
+               "/diagnostics counting the stale state")
     # SIGINT while active: deactivate first, so the robot gets its zero command
     n = len(robot.commands)
     assert node.stop() == 0
