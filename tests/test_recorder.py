@@ -115,11 +115,13 @@ def string_msg(value) -> bytes:
     return serialize_message(String(data=json.dumps(value)))
 
 
-def run_steps(pub: Publisher, steps: int, rate: float, start: int = 0, stop_at=None) -> list[float]:
-    """Publish `steps` steps at `rate` steps/s; returns each step's send time (monotonic)."""
+def run_steps(pub: Publisher, steps: int, rate: float, start: int = 0, stop_after=None) -> list[float]:
+    """Publish `steps` steps at `rate` steps/s, or for `stop_after` s from the first; returns each step's send time
+    (monotonic). The messages are made before the clock starts (seconds of work on a loaded machine)."""
     prepared = [step_messages(k) for k in range(start, start + steps)]
     sent_at = []
     t0 = time.monotonic()
+    stop_at = None if stop_after is None else t0 + stop_after
     for j, msgs in enumerate(prepared):
         if stop_at is not None and time.monotonic() >= stop_at:
             break
@@ -246,9 +248,8 @@ def test_sigkill_loses_at_most_the_last_second(procs, publisher, tmp_path):
     bag = tmp_path / "killed"
     rec = start_recorder(procs, bag, "--topics", *LOOP)
     publisher.wait_matched()
-    kill_at = time.monotonic() + 3.0
-    # publish until the kill, and on for a moment after it (a loop does not stop for its recorder)
-    sent_at = run_steps(publisher, 6000, 1000.0, stop_at=kill_at)
+    # publish for 3 s, then kill
+    sent_at = run_steps(publisher, 6000, 1000.0, stop_after=3.0)
     rec.signal(signal.SIGKILL)
     killed = time.monotonic()
     rec.wait(10)

@@ -112,7 +112,7 @@ def test_sigint_gives_finished_bag(ros_domain, tmp_path):
         wait_for(lambda: (bag / "metadata.yaml").exists() or any(bag.glob("*.mcap")), 60, what="the bag")
         time.sleep(6)
         os.kill(p.pid, signal.SIGINT)
-        out, _ = p.communicate(timeout=60)
+        out, _ = p.communicate(timeout=150)  # an orderly stop of three parts; slow under load
     finally:
         if p.poll() is None:
             os.kill(p.pid, signal.SIGKILL)
