@@ -10,6 +10,11 @@ A benchmark, not a test. Four measurements, one after another, in a ROS domain o
   backends     the policy node alone with `backend numpy` and `backend onnxruntime` (the same policy,
                exported with `qmlp export --onnx`): its own observation-to-action time, the round
                trip from an in-process publisher, and the actor's forward in-process, per backend
+  graph changes `qmlp sim --mode realtime --rate-factor 0.2` (100 Hz, 1,000 steps) while 3 participants join,
+               per variant (GRAPH_VARIANTS: none, plain rclpy joiners, `qmlp swap` from the command line, each
+               also with configs/fastdds-udp-loopback.xml): steps without a fresh action, the policy node's
+               observation-to-action max, the bridge's tick error max (--graph-repeats N, 0 skips it;
+               --only-graph-changes runs it alone)
 and for each ROS run: env steps/s (the bridge's own clock, and the bag's span), observation to
 action latency percentiles (the policy node's own figure, and the bag's from recorder
 reception times), and messages sent vs recorded per topic (policy_status / bridge_status
@@ -256,6 +261,95 @@ def render_backends(x: dict) -> list[str]:
     return L
 
 
+# --- graph changes ------------------------------------------------------------------------------
+UDP_PROFILE = ROOT / "configs/fastdds-udp-loopback.xml"
+GRAPH_VARIANTS = {  # name: (what joins, whether the loop and the joiners run with UDP_PROFILE)
+    "none": (None, False),
+    "bare": ("bare", False),
+    "swap": ("swap", False),
+    "bare+udp": ("bare", True),
+    "swap+udp": ("swap", True),
+}
+"""none: no joins (the machine's own noise); bare: plain rclpy processes that create a node and sleep (a user's
+tool: ros2 topic echo, rviz); swap: `qmlp swap` of the running policy from the command line; +udp: the loop's
+parts and the joiners with FASTRTPS_DEFAULT_PROFILES_FILE=configs/fastdds-udp-loopback.xml (they listen on UDP
+loopback only, so they never open each other's shared-memory ports); bare joiners stay plain even then"""
+GRAPH_STEPS, GRAPH_JOINS = 1000, 3
+
+
+def graph_worker(policy: Path, variant: str, steps: int, joins: int) -> dict:
+    """One `qmlp sim --mode realtime --rate-factor 0.2` run (recorded), `joins` joiners once it is stepping."""
+    from qmlp_ros.bag.analysis import analyze
+    from qmlp_ros.graph_churn import Joiners
+    from qmlp_ros.launcher import SimConfig, SimRun, bridge_config
+    from sim_bridge import topics as T
+
+    kind, _ = GRAPH_VARIANTS[variant]
+    domain = int(os.environ["ROS_DOMAIN_ID"])
+    with tempfile.TemporaryDirectory(prefix="qmlp-graph-") as tmp_s:
+        tmp = Path(tmp_s)
+        cfg = SimConfig(env=ENV, policy=str(policy), bag=str(tmp / "bag"), max_episode_steps=steps // 4, timeout=300,
+                        bridge=bridge_config(episodes=4, mode="realtime", rate_factor=0.2), log_dir=str(tmp / "logs"))
+        with SimRun(cfg) as run:
+            run.wait_for(lambda ends: len(ends) >= 1, 150)
+            made = []
+            if kind is not None:
+                argv = [sys.executable, "-m", "qmlp_ros", "swap", str(policy)] if kind == "swap" else None
+                made = Joiners(domain, n=joins, gap_s=1.0, alive_s=1.5, argv=argv,
+                               unset=() if kind == "swap" else ("FASTRTPS_DEFAULT_PROFILES_FILE",)).run()
+            res = run.wait()
+        a = analyze(tmp / "bag")
+        flagged = [x for x in a.records.steps if x.flags & T.FLAG_LATE]
+        bs, ps = res.bridge_status, res.policy_status
+        return {"ok": res.ok, "steps": bs.get("steps"), "steps_without_fresh_action": bs.get("late", 0) + bs.get("missing", 0),
+                "late": bs.get("late"), "missing": bs.get("missing"), "watchdog": bs.get("watchdog"),
+                "overruns": bs.get("overruns"), "tick_error_max_ms": (bs.get("period_error_ms") or {}).get("max"),
+                "obs_to_action_max_ms": (ps.get("latency_ms") or {}).get("max"),
+                "near_joins": sum(any(j.start_ns <= x.log_ns <= (j.end_ns or j.start_ns) + 1.5e9 for j in made)
+                                  for x in flagged),
+                "joined": sum(1 for j in made if j.returncode == 0)}
+
+
+def graph_changes(policy: Path, repeats: int, variants: list[str]) -> dict:
+    """Each variant `repeats` times, interleaved, each in a worker process of its own environment."""
+    runs: dict[str, list[dict]] = {v: [] for v in variants}
+    for _ in range(repeats):
+        for v in variants:
+            env = dict(os.environ)
+            env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+            if GRAPH_VARIANTS[v][1]:
+                env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(UDP_PROFILE)
+            p = subprocess.run([sys.executable, __file__, "--graph-worker", v, "--graph-policy", str(policy)],
+                               env=env, capture_output=True, text=True, timeout=600)
+            lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
+            runs[v].append(json.loads(lines[-1]) if lines else {"ok": False, "error": (p.stderr or p.stdout)[-500:]})
+    out: dict = {"steps": GRAPH_STEPS, "joins": GRAPH_JOINS, "rate_hz": 100, "runs": runs, "median": {}}
+    for v, rs in runs.items():
+        good = [x for x in rs if x.get("ok")]
+        out["median"][v] = {k: (float(np.median([x[k] for x in good])) if good else None,
+                                min((x[k] for x in good), default=None), max((x[k] for x in good), default=None))
+                            for k in ("steps_without_fresh_action", "obs_to_action_max_ms", "tick_error_max_ms")}
+        out["median"][v]["ok_runs"] = (len(good), len(rs))
+    return out
+
+
+def render_graph(g: dict) -> list[str]:
+    L = ["", f"graph changes: {g['joins']} joins during {g['steps']} realtime steps at {g['rate_hz']} Hz (rate factor "
+         "0.2, recorded); median [min-max] of the runs:",
+         f"  {'variant':<10} {'runs ok':>7}  {'steps w/o fresh action':<24} {'obs->action max ms':<24} "
+         f"{'tick error max ms':<24}"]
+
+    def cell(t) -> str:
+        med, lo, hi = t
+        return "-" if med is None else f"{med:.0f} [{lo:.0f}-{hi:.0f}]"
+
+    for v, m in g["median"].items():
+        ok, n = m["ok_runs"]
+        L.append(f"  {v:<10} {f'{ok}/{n}':>7}  {cell(m['steps_without_fresh_action']):<24} "
+                 f"{cell(m['obs_to_action_max_ms']):<24} {cell(m['tick_error_max_ms']):<24}")
+    return L
+
+
 # --- report ------------------------------------------------------------------------------------
 def fmt_lat(d: dict | None) -> str:
     return "-" if not d else " / ".join(f"{d[k]:.3f}" for k in ("p50", "p95", "p99", "max"))
@@ -292,6 +386,8 @@ def render(r: dict) -> str:
                      f"{x.get('bridge_period_error_ms')}")
     if r.get("backends"):
         L += render_backends(r["backends"])
+    if r.get("graph_changes"):
+        L += render_graph(r["graph_changes"])
     L.append("")
     L.append("targets:")
     for k, (ok, got) in r["targets"].items():
@@ -343,8 +439,17 @@ def main() -> int:
     ap.add_argument("--backend-steps", type=int, default=2000,
                     help="observations per policy-node backend (default 2000; 0 skips the section)")
     ap.add_argument("--only-backends", action="store_true", help="run the policy-node backends section alone")
+    ap.add_argument("--graph-repeats", type=int, default=1,
+                    help="runs per graph-change variant (default 1; 0 skips the section)")
+    ap.add_argument("--graph-variants", nargs="+", choices=list(GRAPH_VARIANTS), default=list(GRAPH_VARIANTS))
+    ap.add_argument("--only-graph-changes", action="store_true", help="run the graph-change section alone")
+    ap.add_argument("--graph-worker", help=argparse.SUPPRESS)
+    ap.add_argument("--graph-policy", help=argparse.SUPPRESS)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    if args.graph_worker:  # one run of graph_changes, in its own process and environment
+        print(json.dumps(graph_worker(Path(args.graph_policy), args.graph_worker, GRAPH_STEPS, GRAPH_JOINS)))
+        return 0
 
     from qmlp_ros.testing import leased_domain
 
@@ -359,6 +464,11 @@ def main() -> int:
             r["backends"] = backends(policy, tmp, args.backend_steps or 2000)
             print(json.dumps(r, indent=2) if args.json else render(r))
             return 0
+        if args.only_graph_changes:
+            r["graph_changes"] = graph_changes(policy, args.graph_repeats or 1, args.graph_variants)
+            head = [f"machine: {r['uptime']}  ({r['cpus']} CPUs)", f"policy: {r['policy']}"]
+            print(json.dumps(r, indent=2) if args.json else "\n".join(head + render_graph(r["graph_changes"])))
+            return 0
         r["in_process"] = in_process(policy, 1000 * args.episodes)
         r["ros_record"] = ros_run(policy, tmp, "ros_record", args.episodes, record=True)
         if not args.no_bare:
@@ -370,6 +480,8 @@ def main() -> int:
             r["robot_record"] = ros_run(policy, tmp, "robot_record", args.episodes, record=True, interface="robot")
         if args.backend_steps:
             r["backends"] = backends(policy, tmp, args.backend_steps)
+        if args.graph_repeats:
+            r["graph_changes"] = graph_changes(policy, args.graph_repeats, args.graph_variants)
     r["targets"] = check_targets(r)
     if args.json:
         print(json.dumps(r, indent=2))

@@ -18,7 +18,9 @@ decided here, so every rule is unit-tested without DDS (tests/test_robot_interfa
   withheld: no command, counted; the robot's controller timeout (or the bridge's watchdog)
   takes over. `clock_mismatch` is judged on arrival in both modes and does not count as the
   last state for the order check (one garbage stamp from the future must not make every
-  later state `out_of_order`); `stale` is judged on arrival (on_state) or at the tick (timer).
+  later state `out_of_order`); `stale` is judged on arrival (on_state) or at the tick (timer),
+  and again right before the command goes out (`recheck`: the node may have been held up in
+  between, e.g. by a DDS graph change freezing its process; counted `stale_at_send` too).
 - **Control timing** (`RobotControl`): `on_state` answers each complete state as it comes;
   `timer` acts every control period (`TickSchedule`) on the latest complete state.
 - **Commands** (`command_values`): the action in the layout's action-joint order, as efforts
@@ -302,7 +304,8 @@ class RobotControl:
     rejected_<kind> (REJECT_KINDS), withheld_<kind> (WITHHELD_KINDS), unpaired, and in timer
     mode ticks, missed_ticks (periods skipped because the node was held up), late_ticks (a tick
     taken more than half a period late), reused_states (a tick acting again on the state the
-    previous tick used: no newer state came in between).
+    previous tick used: no newer state came in between); stale_at_send (the part of withheld_stale
+    caught by `recheck`, right before publishing: the state went stale while its command was made).
     """
 
     def __init__(self, layout: ObservationLayout, control_mode: str, max_state_age_s: float,
@@ -322,7 +325,7 @@ class RobotControl:
             else None
         self.latest: State | None = None
         self._acted_stamp: int | None = None
-        self.counts: dict[str, int] = {"joint_states": 0, "odoms": 0, "states": 0, "unpaired": 0}
+        self.counts: dict[str, int] = {"joint_states": 0, "odoms": 0, "states": 0, "unpaired": 0, "stale_at_send": 0}
         self.counts |= {f"rejected_{k}": 0 for k in REJECT_KINDS}
         self.counts |= {f"withheld_{k}": 0 for k in WITHHELD_KINDS}
         if self.schedule is not None:
@@ -366,6 +369,16 @@ class RobotControl:
             self.counts["reused_states"] += 1
         self._acted_stamp = s.stamp_ns
         return Outcome(s)
+
+    def recheck(self, state: State, now_ns: int) -> Outcome:
+        """Right before a command answering `state` is published: act only if the state is still no older
+        than max_state_age_s (judged on arrival or at the tick, but the node can be held up between that and
+        the publish: a GIL held by a thread blocked in DDS, the OS); else withheld `stale`, counted."""
+        problem = judge_age(state.stamp_ns, now_ns, self.max_age_ns)
+        if problem is not None and problem[0] == "stale":
+            self.counts["stale_at_send"] += 1
+            return self._withheld(*problem)
+        return Outcome(state)
 
     def restart(self) -> None:
         """On activate: the timer starts afresh, and no state from before counts as acted on."""

@@ -84,7 +84,9 @@ equal the running one's (observation sources and clips, action joints and gears,
 `command_interface`, and counters: `joint_states`, `odoms`, `states`, `commands`,
 `zero_commands`, `rejected_<kind>`, `withheld_<stale|clock_mismatch|no_state>`, `unpaired`,
 `states_while_inactive`, `ignored_unconfigured`, `non_finite_actions`, `swaps`,
-`rejected_swaps`; timer mode: `ticks`, `missed_ticks`, `late_ticks`, `reused_states`;
+`rejected_swaps`, `stale_at_send` (withheld_stale caught right before publishing), `late_commands`
+(the publish itself returned after the state was older than max_state_age_s: DDS held it up, see
+"Graph changes" in the README); timer mode: `ticks`, `missed_ticks`, `late_ticks`, `reused_states`;
 `latency_ms` (state received, or tick, to command published), `state_age_ms` (at the command),
 `tick_lateness_ms` (timer) as p50/p95/p99/max over the last 4096.
 
@@ -205,11 +207,11 @@ class RobotPolicyNode(LifecycleNode):
         self._sim_now_ns: int | None = None
         self._last_log: dict[str, float] = {}
         self.counts = {"commands": 0, "zero_commands": 0, "states_while_inactive": 0, "ignored_unconfigured": 0,
-                       "non_finite_actions": 0, "swaps": 0, "rejected_swaps": 0}
+                       "non_finite_actions": 0, "swaps": 0, "rejected_swaps": 0, "late_commands": 0}
         self._latency, self._age, self._lateness = Window(), Window(), Window()
         self._reporter = Reporter(f"{self.get_name()}: policy", "states", "commands",
                                   [f"rejected_{k}" for k in REJECT_KINDS] + [f"withheld_{k}" for k in WITHHELD_KINDS]
-                                  + ["non_finite_actions", "rejected_swaps"])
+                                  + ["non_finite_actions", "rejected_swaps", "late_commands"])
         # --- entities -------------------------------------------------------------------
         # State subscriptions (and the control thread's own /clock) belong to the control thread
         # (ControlPath: no executor runs them); services, parameters and the status timer run in
@@ -406,6 +408,12 @@ class RobotPolicyNode(LifecycleNode):
             self.counts["non_finite_actions"] += 1
             self._log_problem("non_finite_actions", "the policy's action holds NaN or Inf: no command")
             return
+        ctl = self.control
+        if ctl is not None:  # the age again: the process may have been held up since it was judged
+            out = ctl.recheck(state, self._now_ns())
+            if out.problem is not None:
+                self._log_problem(*out.problem)
+                return
         msg = self._cmd
         msg.data = array.array("d", values.tobytes())
         self._dim.label = f"stamp_ns={state.stamp_ns}"
@@ -415,7 +423,12 @@ class RobotPolicyNode(LifecycleNode):
             self.command_pub.publish(msg)
             self.counts["commands"] += 1
         self._latency.add(time.perf_counter() - t0)
-        self._age.add((self._now_ns() - state.stamp_ns) / 1e9)
+        age_ns = self._now_ns() - state.stamp_ns
+        self._age.add(age_ns / 1e9)
+        if ctl is not None and age_ns > ctl.max_age_ns:  # handed over fresh; the publish call itself took that long
+            self.counts["late_commands"] += 1
+            self._log_problem("late_commands", f"a command's publish returned when its state was {age_ns / 1e9:.3f} s "
+                              "old, over max_state_age_s: DDS held the publish up (a graph change?)")
 
     def _log_problem(self, kind: str, message: str) -> None:
         """At most one line per log_throttle_s per kind (rclpy's throttle is per call site)."""

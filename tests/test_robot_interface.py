@@ -189,6 +189,20 @@ def test_timer_control_acts_on_the_latest_state_each_period(cheetah):
     assert RobotControl(cheetah, "timer", 0.1, control_period_s=0.005).period_s == 0.005
 
 
+def test_recheck_withholds_a_state_that_went_stale_while_its_command_was_made(cheetah):
+    """A graph change can freeze the node between the tick's age check and the publish (DDS holding the
+    process, see README "Graph changes"): the age is judged again right before the command goes out."""
+    c = RobotControl(cheetah, "timer", 0.1)
+    assert c.schedule.due(0)
+    c.joint_states(10 * MS, *js(cheetah), 10 * MS, 0.0)
+    assert c.schedule.due(50 * MS)
+    s = c.tick(50 * MS).state
+    assert s is not None and c.recheck(s, 60 * MS).state is s  # 50 ms old: still fresh
+    out = c.recheck(s, 450 * MS)  # held up 400 ms after the tick
+    assert out.state is None and out.problem[0] == "withheld_stale"
+    assert c.counts["withheld_stale"] == 1 and c.counts["stale_at_send"] == 1
+
+
 def test_swap_layout_must_match(cheetah, ant):
     assert same_layout(cheetah, layout_for("HalfCheetah-v5")) is None
     assert "17 observation" in same_layout(ant, cheetah)
