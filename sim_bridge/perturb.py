@@ -1,5 +1,9 @@
 """Sim-to-real perturbations other than noise: latency, message drop, period jitter, dynamics.
 
+Latency is a whole number of env steps (DelayLine), fixed, or drawn per episode from a range
+`[lo, hi]` (`draw_latency`, uniform over lo..hi, on its own stream LATENCY_STREAM): training
+takes ranges (sim_bridge.params.LATENCY_RANGES), the bridge fixed latencies.
+
 No ROS here; SimCore and the bridge node use these. Every random draw comes from a numpy
 Generator seeded from `(perturb_seed, episode_seed, stream)`, so each episode's perturbations
 are reproducible on their own and independent of the noise streams (`sim_bridge.noise`).
