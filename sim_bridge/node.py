@@ -19,6 +19,19 @@ Usage:
 | /qmlp/perturbations  | std_msgs/String          | latched | start and every change    | JSON: all perturbation settings and this episode's dynamics draw |
 | /qmlp/bridge_status  | std_msgs/String          | latched | 1 Hz, on pause, at exit   | JSON counters, below |
 
+With `interface robot` (read-only) the bridge plays the robot, and /qmlp/observation and /qmlp/action
+are neither published nor read:
+| name                        | type                       | QoS     | rate                 | content |
+|-----------------------------|----------------------------|---------|----------------------|---------|
+| /clock                      | rosgraph_msgs/Clock        | clock   | every step and reset | published first |
+| /odom (free-base envs)      | nav_msgs/Odometry          | loop    | every step and reset | the free joint's body in `odom` (sim_bridge/odometry.py), the step's stamp; not published when the state is dropped |
+| /joint_states               | sensor_msgs/JointState     | loop    | every step and reset | as above, the step's stamp; not published when the state is dropped |
+| /effort_controller/commands (sub) | std_msgs/Float64MultiArray | command | one per state | data in actuator order: efforts (`command_interface effort`, divided by the gear) or the action (`normalized`); layout.dim[0].label `stamp_ns=<stamp of the state it answers>` |
+Commands go through the same rules as actions (sim_bridge/stepper.py, Stepper.on_command); one whose
+label names no state (`stamp_ns=none`: a policy node's zero command at deactivate) counts `unstamped`.
+With a qmlp policy node on the graph (it publishes /qmlp/policy_status) the start also waits for its
+state `active`. Observation noise and latency are refused (they act on /qmlp/observation's vector).
+
 Every message of one step carries the same stamp: the sim time after the step, which is
 also the stamp (= id) of the next observation. A reset ticks the clock too, so the first
 observation of an episode has a stamp of its own. The terminal observation of an episode
@@ -37,9 +50,9 @@ latency they describe the action applied, chosen k steps earlier).
 "truncated", "reason"}` with reason "terminated", "truncated" or "reset" (a reset service
 call cut it; such an episode does not count towards `episodes`).
 
-`/qmlp/bridge_status` JSON: state (running, paused, done, stopped), mode, sim_time, episode,
+`/qmlp/bridge_status` JSON: state (running, paused, done, stopped), mode, interface, sim_time, episode,
 steps, episodes (complete), interrupted (cut by reset), rejected, clipped, watchdog, late,
-missing, dropped, stale, overruns, steps_per_s (since the last status), elapsed_s (wall
+missing, dropped, stale, overruns, unstamped (robot interface), steps_per_s (since the last status), elapsed_s (wall
 seconds since the first episode began), and in realtime
 period_error_ms {n, p50, p90, p99, max, within_1ms} (tick time minus its scheduled time, last 2000
 ticks; within_1ms: the fraction of ticks at most 1 ms off).
