@@ -177,6 +177,8 @@ def part_commands(cfg: SimConfig, meta: dict) -> dict[str, list[str]]:
         out["policy_node"] += ["--wait-for-action-subscribers", "2"]
     if robot:  # without sim time the node's clock is wall time, and every sim stamp a clock mismatch
         out["policy_node"] += ["--ros-args", "-p", "use_sim_time:=true"]
+        if cfg.bag:  # active (which the bridge waits for) once the bridge and the recorder hear its commands
+            out["policy_node"] += ["-p", "wait_for_command_subscribers:=2"]
         if cfg.bridge.mode == "lockstep":
             out["policy_node"] += ["-p", f"max_state_age_s:={ROBOT_LOCKSTEP_MAX_STATE_AGE_S!r}"]
     bridge_cfg = dataclasses.replace(

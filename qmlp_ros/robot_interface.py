@@ -76,6 +76,9 @@ ROBOT_PARAMS: tuple[RobotParam, ...] = (
                "policy's control period, e.g. 0.05 for HalfCheetah-v5)"),
     RobotParam("autostart", "bool", False, True, "configure and activate at start (`qmlp sim` sets it); "
                "otherwise the node waits, unconfigured, for `ros2 lifecycle set`"),
+    RobotParam("wait_for_command_subscribers", "int", 0, True, "with `autostart`: activate only once the commands "
+               "topic has this many matched subscribers, at most WAIT_FOR_SUBSCRIBERS_S (`qmlp sim` sets 2 when it "
+               "records: the bridge and the recorder, so the bag holds the first command)"),
     RobotParam("joint_states_topic", "string", "/joint_states", True, "sensor_msgs/JointState in "
                "(or remap: `-r /joint_states:=...`)"),
     RobotParam("odom_topic", "string", "/odom", True, "nav_msgs/Odometry in, free-base layouts only"),
@@ -101,6 +104,8 @@ def check_param(name: str, value: object) -> str | None:
         return f"{name} must be one of {', '.join(p.choices)}, got {value!r}"
     if name == "max_state_age_s" and not (isinstance(value, float) and math.isfinite(value) and value > 0):
         return f"max_state_age_s must be a finite double > 0 (seconds), got {value!r}"
+    if name == "wait_for_command_subscribers" and not (isinstance(value, int) and value >= 0):
+        return f"wait_for_command_subscribers must be an integer >= 0, got {value!r}"
     if name == "control_period_s" and not (isinstance(value, float) and math.isfinite(value) and value >= 0):
         return f"control_period_s must be a finite double >= 0 (seconds; 0: the layout's dt), got {value!r}"
     return None

@@ -43,6 +43,7 @@ Parameters (`interface` is read by qmlp_ros.policy_node.main to choose this clas
 | `max_state_age_s` | double | `0.1` | s by the node's clock (sim time with use_sim_time); an older state is not acted on: the command is withheld and counted |
 | `control_period_s` | double, read-only | `0.0` | s; timer mode's period; 0: the layout's dt (the policy's control period, e.g. 0.05 for HalfCheetah-v5) |
 | `autostart` | bool, read-only | false | configure and activate at start (`qmlp sim` sets it); otherwise the node waits, unconfigured, for `ros2 lifecycle set` |
+| `wait_for_command_subscribers` | int, read-only | `0` | with `autostart`: activate only once the commands topic has this many matched subscribers, at most WAIT_FOR_SUBSCRIBERS_S (`qmlp sim` sets 2 when it records: the bridge and the recorder, so the bag holds the first command) |
 | `joint_states_topic` | string, read-only | `/joint_states` | sensor_msgs/JointState in (or remap: `-r /joint_states:=...`) |
 | `odom_topic` | string, read-only | `/odom` | nav_msgs/Odometry in, free-base layouts only |
 | `commands_topic` | string, read-only | `/effort_controller/commands` | std_msgs/Float64MultiArray out |
@@ -148,6 +149,8 @@ from .robot_interface import (
 _TYPES = {"bool": ParameterType.PARAMETER_BOOL, "int": ParameterType.PARAMETER_INTEGER,
           "double": ParameterType.PARAMETER_DOUBLE, "string": ParameterType.PARAMETER_STRING}
 SUCCESS, FAILURE = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE
+WAIT_FOR_SUBSCRIBERS_S = 30.0
+"""autostart with wait_for_command_subscribers: the longest wait for them before activating anyway (logged)"""
 
 
 class Window:
@@ -248,10 +251,26 @@ class RobotPolicyNode(LifecycleNode):
         if get("autostart").value:
             if self.trigger_configure() != SUCCESS:
                 raise StartError(f"autostart: configure failed: {self._configure_error}")
+            self._wait_for_command_subscribers(int(get("wait_for_command_subscribers").value))
             if self.trigger_activate() != SUCCESS:
                 raise StartError("autostart: activate failed")
 
     _configure_error = ""
+
+    def _wait_for_command_subscribers(self, n: int) -> None:
+        """Autostart: activate only once the commands topic has `n` matched subscribers (discovery runs in DDS's
+        threads: no spinning needed), or after WAIT_FOR_SUBSCRIBERS_S. A bridge that waits for `active` then
+        starts only when the recorder too hears the commands, as the qmlp interface's wait_for_action_subscribers."""
+        if n <= 0:
+            return
+        deadline = time.monotonic() + WAIT_FOR_SUBSCRIBERS_S
+        while self.command_pub.get_subscription_count() < n and self.context.ok():
+            if time.monotonic() > deadline:
+                self.get_logger().warning(f"{self.command_pub.get_subscription_count()} of {n} subscribers of "
+                                          f"{self.command_pub.topic_name} after {WAIT_FOR_SUBSCRIBERS_S:g} s: "
+                                          "activating anyway")
+                return
+            time.sleep(0.01)
 
     # --- lifecycle (executor's thread; autostart: __init__) --------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:

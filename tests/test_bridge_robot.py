@@ -200,12 +200,9 @@ def test_realtime_late_commands_and_the_free_base_odometry(procs):
     gears = layout_for("Ant-v5", kwargs).gears
     pending: list[tuple[str, np.ndarray]] = []
 
-    def answer(stamp, i):  # every other state is answered only with the next one: late
-        pending.append((f"stamp_ns={stamp}", np.full(8, 0.1) * gears))
-        if i % 2:
-            return []
+    def answer(stamp, i):  # each state is answered only when the next one comes: every command a step late
         out = list(pending)
-        pending.clear()
+        pending[:] = [(f"stamp_ns={stamp}", np.full(8, 0.1) * gears)]
         return out
 
     c = Commander(procs.domain, answer)
@@ -217,7 +214,7 @@ def test_realtime_late_commands_and_the_free_base_odometry(procs):
         c.spin_until(lambda: b.p.poll() is not None and c.status.get("state") == "done", 90)
         assert b.wait(10) == 0, b.output()[-2000:]
         st = c.status
-        assert st["steps"] == 40 and st["late"] > 5 and st["rejected"] == 0, st
+        assert st["steps"] == 40 and st["late"] > 20 and st["rejected"] == 0, st
         stamps = [s for s, _ in c.states]
         assert set(c.odoms) == set(stamps)  # one /odom per state, with its stamp
         first = c.odoms[stamps[0]]

@@ -138,6 +138,7 @@ def test_robot_interface_flags_start_the_robot_loop():
     assert node[node.index("--interface") + 1] == "robot" and "--autostart" in node
     assert node[node.index("--command-interface") + 1] == "normalized"
     assert "use_sim_time:=true" in node and "max_state_age_s:=1000000.0" in node  # lockstep: no age
+    assert "wait_for_command_subscribers:=2" in node  # recording: the bridge and the recorder hear every command
     assert "--wait-for-action-subscribers" not in node and "--env" not in node
     heard, _ = bridge_heard(cfg)
     assert (heard.interface, heard.command_interface) == ("robot", "normalized")
