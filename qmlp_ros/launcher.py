@@ -169,8 +169,8 @@ def part_commands(cfg: SimConfig, meta: dict) -> dict[str, list[str]]:
     if robot:  # the robot-interface node, walked to active by itself, on the bridge's sim clock (its stamps)
         out["policy_node"] = py + ["policy-node", "--policy", cfg.policy, "--interface", "robot",
                                    "--command-interface", cfg.bridge.command_interface, "--autostart"]
-    else:
-        out["policy_node"] = py + ["policy-node", "--policy", cfg.policy, "--env", cfg.env]
+    else:  # --env checks the dims against the env's defaults: with options, the (checked) first policy's are the dims
+        out["policy_node"] = py + ["policy-node", "--policy", cfg.policy] + ([] if cfg.env_kwargs else ["--env", cfg.env])
     if cfg.policy_dir:
         out["policy_node"] += ["--policy-dir", cfg.policy_dir]
     if cfg.bag and not robot:  # the bridge cannot see whether the recorder hears the actions: the policy node waits

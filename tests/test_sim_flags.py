@@ -150,6 +150,9 @@ def test_robot_interface_flags_start_the_robot_loop():
     realtime = part_commands(SimConfig("HalfCheetah-v5", "p", bridge=sim_cmd.bridge_of(
         sim_args("--interface", "robot", "--mode", "realtime"))), {})["policy_node"]
     assert not any(a.startswith("max_state_age_s") for a in realtime)  # realtime: the age means what it means
+    qmlp_node = part_commands(SimConfig("Ant-v5", "p", env_kwargs={"include_cfrc_ext_in_observation": False}),
+                              {})["policy_node"]
+    assert "--env" not in qmlp_node  # its dims check would use the env's default options: the policy's dims instead
     plain = SimConfig("HalfCheetah-v5", "p.safetensors", bag="b")  # the qmlp interface: as before
     assert "interface" not in run_metadata(plain) and "--env-kwargs" not in part_commands(plain, {})["bridge"]
     with pytest.raises(SystemExit):
