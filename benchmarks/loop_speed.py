@@ -303,11 +303,30 @@ def graph_worker(policy: Path, variant: str, steps: int, joins: int) -> dict:
         bs, ps = res.bridge_status, res.policy_status
         return {"ok": res.ok, "steps": bs.get("steps"), "steps_without_fresh_action": bs.get("late", 0) + bs.get("missing", 0),
                 "late": bs.get("late"), "missing": bs.get("missing"), "watchdog": bs.get("watchdog"),
-                "overruns": bs.get("overruns"), "tick_error_max_ms": (bs.get("period_error_ms") or {}).get("max"),
+                "overruns": bs.get("overruns"), "bridge_tick_error_max_ms": (bs.get("period_error_ms") or {}).get("max"),
+                "tick_error_max_ms": step_gap_max_ms(tmp / "bag", 10.0),
                 "obs_to_action_max_ms": (ps.get("latency_ms") or {}).get("max"),
                 "near_joins": sum(any(j.start_ns <= x.log_ns <= (j.end_ns or j.start_ns) + 1.5e9 for j in made)
                                   for x in flagged),
                 "joined": sum(1 for j in made if j.returncode == 0)}
+
+
+def step_gap_max_ms(bag: Path, period_ms: float) -> float | None:
+    """The bridge's longest interval between two steps of an episode beyond the period, ms, by the DDS source
+    stamps of /qmlp/step (when the bridge published each). Its own tick error is taken before a tick's step and
+    publishing, so a publish held up inside a tick shows as an overrun (the schedule restarts) rather than there."""
+    from qmlp_ros.bag.reader import iter_messages
+    from sim_bridge import topics as T
+
+    prev: tuple[float, int] | None = None
+    worst = None
+    for m in iter_messages(bag, topics=[T.STEP]):
+        ep = int(m.msg.position[3])
+        if prev is not None and prev[1] == ep:
+            gap = (m.publish_time - prev[0]) / 1e6 - period_ms
+            worst = gap if worst is None else max(worst, gap)
+        prev = (m.publish_time, ep)
+    return worst
 
 
 def graph_changes(policy: Path, repeats: int, variants: list[str]) -> dict:
@@ -335,7 +354,8 @@ def graph_changes(policy: Path, repeats: int, variants: list[str]) -> dict:
 
 def render_graph(g: dict) -> list[str]:
     L = ["", f"graph changes: {g['joins']} joins during {g['steps']} realtime steps at {g['rate_hz']} Hz (rate factor "
-         "0.2, recorded); median [min-max] of the runs:",
+         "0.2, recorded); median [min-max] of the runs (tick error: the longest interval between two steps beyond the "
+         "10 ms period, by the steps' DDS source stamps):",
          f"  {'variant':<10} {'runs ok':>7}  {'steps w/o fresh action':<24} {'obs->action max ms':<24} "
          f"{'tick error max ms':<24}"]
 

@@ -8,9 +8,11 @@ under the participant's send lock; rclpy's publish keeps the GIL meanwhile): at 
 about 34 steps on the held action. The bounds below are behaviour bounds for a loaded 2-core CI
 machine, not a benchmark (benchmarks/loop_speed.py --graph-changes measures):
 - qmlp interface, `qmlp sim --mode realtime --rate-factor 0.2` (100 Hz), 1,000 steps, 3 joins:
-  no watchdog step, no action applied that answers a newer observation or goes back to an older one
-  than the last applied, the policy node's observation-to-action max and the bridge's tick error max
-  under 1 s, and steps without a fresh action (late + missing) at most STEPS_WITHOUT_FRESH_ACTION_MAX;
+  no watchdog step (watchdog_timeout 2 s: on a loaded CI machine the OS can hold a process for most
+  of a second; measured here at load 9: a longest step interval of 857 ms), no action
+  applied that answers a newer observation or goes back to an older one than the last applied, the
+  policy node's observation-to-action max, the bridge's tick error max and its longest step interval
+  under 2 s, and steps without a fresh action (late + missing) at most STEPS_WITHOUT_FRESH_ACTION_MAX;
 - robot interface, `control_mode timer` on the wall clock (10 ms period, max_state_age_s 50 ms),
   3 joins: every command the robot gets was handed to DDS on a state at most max_state_age_s old
   (by DDS's own source timestamp: what the node did, not how late DDS delivered it), and the
@@ -39,20 +41,36 @@ pytestmark = [pytest.mark.ros]
 JOINS = 3
 STEPS, EPISODES = 1000, 4
 STEPS_WITHOUT_FRESH_ACTION_MAX = 300
-"""of 1,000 steps at 100 Hz with 3 joins: measured on this 2-core machine, loaded by other work, 0-? (see
-README "Graph changes"); three stalls of 333 ms each are about 100; the rest is headroom for a CI machine
-whose two cores are busy (the loop alone then misses some steps without any join)"""
+"""of 1,000 steps at 100 Hz with 3 joins. Measured on this 2-core machine with other work on it (load 6-9):
+79, 108 and 140 (32-91 of them within 1.5 s of a join; one run had a 331 ms policy-node stall); on a quiet
+machine 0-3 (benchmarks/loop_speed.py, README "Graph changes"). Three 333 ms stalls are about 100 steps; the
+rest is headroom for a CI machine whose two cores are busy (the loop alone then misses steps without any join)"""
+GAP_MAX_MS = 2000.0
 
 
 def _in_windows(log_ns: int, joins, after_s: float = 1.5) -> bool:
     return any(j.start_ns <= log_ns <= (j.end_ns or j.start_ns) + after_s * 1e9 for j in joins)
 
 
+def _step_gap_max_ms(bag) -> float:
+    """The longest interval between two steps of an episode, by /qmlp/step's DDS source stamps (when the bridge
+    published): a publish held up inside a tick shows here (the bridge's own tick error is taken before it)."""
+    from qmlp_ros.bag.reader import iter_messages
+
+    prev, worst = None, 0.0
+    for m in iter_messages(bag, topics=[topics.STEP]):
+        ep = int(m.msg.position[3])
+        if prev is not None and prev[1] == ep:
+            worst = max(worst, (m.publish_time - prev[0]) / 1e6)
+        prev = (m.publish_time, ep)
+    return worst
+
+
 @pytest.mark.timeout(240)
 def test_participants_joining_a_realtime_run_cost_bounded_steps_and_nothing_stale(closed_loop, ros_domain, tmp_path):
     pol = random_policy(tmp_path / "p.safetensors", "HalfCheetah-v5")
     loop = closed_loop.start(pol, "HalfCheetah-v5", episodes=EPISODES, mode="realtime", rate_factor=0.2,
-                             max_episode_steps=STEPS // EPISODES, timeout=200)
+                             max_episode_steps=STEPS // EPISODES, watchdog_timeout=GAP_MAX_MS / 1e3, timeout=200)
     loop.wait_for_episodes(1, timeout=150)  # stepping for 2.5 s: the loop is settled
     joins = Joiners(ros_domain, n=JOINS, gap_s=1.0, alive_s=1.5).run()
     run = loop.finish()
@@ -63,11 +81,12 @@ def test_participants_joining_a_realtime_run_cost_bounded_steps_and_nothing_stal
     flagged = [s for s in run.records.steps if s.flags & topics.FLAG_LATE]
     near = sum(_in_windows(s.log_ns, joins) for s in flagged)
     tick_max = (bs.get("period_error_ms") or {}).get("max")
+    gap_max = _step_gap_max_ms(run.bag)
     lat_max = (ps.get("latency_ms") or {}).get("max")
     print(f"{JOINS} joins in {STEPS} steps at 100 Hz: late {bs['late']}, missing {bs['missing']} ({near} of the "
           f"{len(flagged)} flagged steps within 1.5 s of a join), watchdog {bs['watchdog']}, overruns "
-          f"{bs.get('overruns')}, tick error max {tick_max} ms, policy node obs->action max {lat_max} ms, bag "
-          f"latency {a.latency_ms}")
+          f"{bs.get('overruns')}, tick error max {tick_max} ms, longest step interval {gap_max:.1f} ms, policy node "
+          f"obs->action max {lat_max} ms, bag latency {a.latency_ms}")
     assert bs["steps"] == STEPS and a.steps["n"] == STEPS
     assert bs["watchdog"] == 0 and a.steps["watchdog"] == 0
     # nothing stale applied: each applied action answers an observation of its own episode at or before the
@@ -78,8 +97,8 @@ def test_participants_joining_a_realtime_run_cost_bounded_steps_and_nothing_stal
         assert lag.action_stamp_ns >= newest.get(lag.episode, -1), lag
         newest[lag.episode] = lag.action_stamp_ns
     assert bs["late"] + bs["missing"] == len(flagged) <= STEPS_WITHOUT_FRESH_ACTION_MAX
-    assert tick_max is not None and tick_max < 1000.0
-    assert lat_max is not None and lat_max < 1000.0
+    assert tick_max is not None and tick_max < GAP_MAX_MS and gap_max < GAP_MAX_MS
+    assert lat_max is not None and lat_max < GAP_MAX_MS
 
 
 @pytest.mark.timeout(180)
@@ -122,12 +141,12 @@ def test_timer_robot_mode_withholds_rather_than_acts_on_stale_states_through_joi
         st0 = robot.status[-1]
         joiners = Joiners(ros_domain, n=JOINS, gap_s=1.0, alive_s=1.5)
         th = threading.Thread(target=joiners.run, name="joiners")
-        t0 = time.monotonic()
+        t0, t_wall0 = time.monotonic(), time.time_ns()
         th.start()
         stream(6.0)
         th.join(timeout=60)
         elapsed = time.monotonic() - t0
-        n_taken = len(taken)
+        n_taken = sum(1 for _, src in taken if src >= t_wall0)
         st = robot.wait(lambda: robot.status[-1]["commands"] >= st0["commands"] + 0.5 * elapsed / period
                         and robot.status[-1], 10, "status")
         assert all(j.returncode == 0 and j.node_ns for j in joiners.joins), joiners.joins
