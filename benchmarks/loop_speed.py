@@ -20,9 +20,10 @@ action latency percentiles (the policy node's own figure, and the bag's from rec
 reception times), and messages sent vs recorded per topic (policy_status / bridge_status
 counts against the bag's). The targets of issue 7 are checked at the end.
 
-    .venv/bin/python benchmarks/loop_speed.py                      # 3 x 1000 steps per run (~1 min)
+    .venv/bin/python benchmarks/loop_speed.py                      # 3 x 1000 steps per run (~3 min with graph changes)
     .venv/bin/python benchmarks/loop_speed.py --episodes 1 --json  # shorter; JSON for scripts
     .venv/bin/python benchmarks/loop_speed.py --only-backends       # the backends section alone (~30 s)
+    .venv/bin/python benchmarks/loop_speed.py --only-graph-changes --graph-repeats 4   # ~2 min per repeat
 
 The policy is the shipped HalfCheetah Q-MLP if there is one, else the local training run's
 best, else a random Q-MLP of the paper's size (the loop's speed does not depend on its weights).
