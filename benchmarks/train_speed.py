@@ -20,11 +20,24 @@ Seed-batched training (`--seeds K`, default 5) is compared with separate runs on
             seeds x steps/s (--two-threads: also all K seeds in one process on 2 torch threads).
 and on one core: one batched process of K seeds against one single-seed process, alone.
 
+The whole process, as a user runs it (`--process-steps A,B`, default 11000,16000; 0 skips it):
+`python -m qmlp_ros train` at its defaults (1 torch thread, 10,000 random steps, evaluations of
+10 episodes every 5,000 steps, checkpoints, its log lines; MLP actor 256-256) against a
+process that builds SB3's model and runs learn() (1 thread, the same hyperparameters, 10,000
+random steps, nothing else), each timed from start to exit at A and at B steps: the marginal
+rate (B - A) / (T(B) - T(A)) cancels start-up (imports, model and env construction, the random
+phase) and leaves what a long run costs per step, evaluations included. CPU time is the
+process's own (user + system, os.wait4).
+
+`--baseline-code DIR` also times another checkout (e.g. `git archive` of an older commit into
+DIR) in the same runs, in-process and whole-process, so a before/after shares one load.
+
 Also: peak RSS of a run whose 1M-transition buffer is full (every page touched), and the
 bytes of a full 1M buffer for each paper env.
 
-    .venv/bin/python benchmarks/train_speed.py                       # the full run (~15 min)
-    .venv/bin/python benchmarks/train_speed.py --steps 2000 --repeats 1   # a quick look (~3 min)
+    .venv/bin/python benchmarks/train_speed.py                       # the full run (~25 min)
+    .venv/bin/python benchmarks/train_speed.py --steps 2000 --repeats 1 --process-steps 0   # a quick look (~3 min)
+    .venv/bin/python benchmarks/train_speed.py --no-window --seeds 0 --no-memory --algos td3   # whole process only
 """
 
 from __future__ import annotations
@@ -355,7 +368,8 @@ def main() -> int:
         ap.error("--steps and --warmup must be multiples of 1000 (and --warmup >= 1000)")
 
     load = os.getloadavg()
-    print(f"# train_speed: {ENV}, {a.warmup} warm-up + {a.steps} timed steps, {a.repeats} repeats, "
+    window = "no in-process window" if a.no_window else f"{a.warmup} warm-up + {a.steps} timed steps"
+    print(f"# train_speed: {ENV}, {window}, {a.repeats} repeats, "
           f"load average at start {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, {os.cpu_count()} CPUs, "
           f"torch threads: ours {a.threads}, SB3 {a.sb3_threads or a.threads}", flush=True)
     algos = a.algos.split(",")
