@@ -107,7 +107,9 @@ def test_sigint_gives_finished_bag(ros_domain, tmp_path):
     bag = tmp_path / "bag"
     p = subprocess.Popen(qmlp_cmd("sim", "--env", ENV, "--policy", str(pol), "--episodes", "50", "--bag", str(bag)),
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
-                         env=os.environ | {"PYTHONUNBUFFERED": "1"}, start_new_session=True)
+                         env=os.environ | {"PYTHONUNBUFFERED": "1"}, start_new_session=True,
+                         # SIGINT as Ctrl-C gives it, even when the suite was started in the background with it ignored
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         wait_for(lambda: (bag / "metadata.yaml").exists() or any(bag.glob("*.mcap")), 60, what="the bag")
         time.sleep(6)

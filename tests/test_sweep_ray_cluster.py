@@ -61,8 +61,11 @@ def children():
 
 def qmlp(children: list, *args: str, log: Path) -> subprocess.Popen:
     with open(log, "ab") as f:
+        # SIGINT as a terminal's Ctrl-C gives it: a suite started in the background by a non-interactive shell
+        # inherits SIGINT ignored, which Python then keeps ignoring
         proc = subprocess.Popen([sys.executable, "-m", "qmlp_ros", *args], stdout=f, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env={**os.environ, **ENV}, cwd=ROOT)
+                                stdin=subprocess.DEVNULL, env={**os.environ, **ENV}, cwd=ROOT,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     children.append(proc)
     return proc
 
