@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -102,6 +104,18 @@ def test_ray_dry_run_plans_from_the_storage(tmp_path, capsys):
     assert f"2 runs in {storage}: 0 done, 0 to resume, 2 new" in out
     assert f"--out {storage}/Pendulum-v1-td3-qmlp-s0" in out
     assert not (tmp_path / "store").exists()  # planning only reads
+
+
+def test_training_entry_point_refuses_a_bad_config_with_exit_2(tmp_path):
+    """`python -m training CONFIG --out DIR`, what a sweep runs: a config it cannot train names the problem."""
+    for text, msg in (('{"algo": "ppo"}', "--algo must be td3 or sac, got 'ppo'"),
+                      ('{"colour": 1}', "colour"), ("[1, 2]", "expected a JSON object")):
+        cfg = tmp_path / "config.json"
+        cfg.write_text(text)
+        r = subprocess.run([sys.executable, "-m", "training", str(cfg), "--out", str(tmp_path / "run")],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and msg in r.stderr, r.stderr
+    assert not (tmp_path / "run" / "progress.csv").exists()
 
 
 @pytest.mark.timeout(200)

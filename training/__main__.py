@@ -22,22 +22,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", metavar="DIR", required=True, help="the run directory (resumed if it holds a checkpoint)")
     args = ap.parse_args(argv)
 
-    from sim_bridge.envs import EnvError
-
     from .config import TrainConfig
-    from .trainer import done_line, train
 
-    try:
+    try:  # the config first: a bad one is refused before torch and the env are imported
         values = json.loads(Path(args.config).read_text())
         if not isinstance(values, dict):
             raise ValueError(f"expected a JSON object of TrainConfig fields, got {type(values).__name__}")
         cfg = TrainConfig(**values).resolved().check()
+    except (OSError, TypeError, ValueError) as e:
+        return error(args.config, e)
+    from sim_bridge.envs import EnvError
+
+    from .trainer import done_line, train
+
+    try:
         result = train(cfg, args.out)
-    except (OSError, TypeError, ValueError, EnvError) as e:
-        print(f"python -m training: error: {args.config}: {e}", file=sys.stderr)
-        return 2
+    except EnvError as e:
+        return error(args.config, e)
     print(done_line(result))
     return 0
+
+
+def error(config: str, e: Exception) -> int:
+    print(f"python -m training: error: {config}: {e}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":
