@@ -6,7 +6,9 @@
 
 Policies: the shipped HalfCheetah-v5 TD3 Q-MLP and MLP, nominal (`...-td3-qmlp`) and trained under
 the loop's perturbations (`...-td3-qmlp-robust`, configs/robust-queue.txt), whichever exist: the
-rows of a policy not shipped yet say so, and so do the targets and the verdict that need it.
+rows of a policy not shipped yet say so, and so do the targets and the verdict that need it. A
+robust policy that is not shipped but lies in results/robustness/candidates/ (ship_policy.py
+--dest; e.g. one below its targets) is measured from there, and its row says so.
 
 The measure is `qmlp robustness --via-ros` (qmlp_ros.robustness_ros: one lockstep `qmlp sim` per
 cell, recorded, returns from the bag) over the kinds obs_latency (1, 2, 4 steps), action_latency
@@ -55,11 +57,19 @@ LABEL = {"obs_latency": "obs latency", "action_latency": "action latency", "dyna
 ACTOR = {"qmlp": "Q-MLP", "mlp": "MLP"}
 
 JSON_OUT = ROOT / "results" / "robustness" / "ros.json"
+CANDIDATES = ROOT / "results" / "robustness" / "candidates"
 PLOTS = ROOT / "results" / "plots"
 
 
-def shipped(names=POLICIES) -> list[Path]:
-    return [SHIPPED_DIR / f"{n}.safetensors" for n in names if (SHIPPED_DIR / f"{n}.safetensors").is_file()]
+def shipped(names=POLICIES, candidates: Path | None = CANDIDATES) -> list[Path]:
+    """Each policy's file: shipped, else (with `candidates`) a candidate of that name, else none."""
+    out = []
+    for n in names:
+        for d in (SHIPPED_DIR, candidates):
+            if d is not None and (d / f"{n}.safetensors").is_file():
+                out.append(d / f"{n}.safetensors")
+                break
+    return out
 
 
 # --- measuring ---------------------------------------------------------------------------------
@@ -98,6 +108,7 @@ def measure(files: list[Path], bags: Path, episodes: int, seed: int, levels: int
         pol = load_policy(f)
         c = pol.card
         policies[f.stem] = {"sha256": pol.sha256, "actor": c.spec.kind, "obs_history": c.obs_history,
+                            "shipped": f.parent.resolve() == SHIPPED_DIR.resolve(),
                             "train_perturbations": c.train_perturbations or {}, "train_steps": c.train_steps,
                             "command": _command(f)}
     cells = [{"policy": r.cell.run_name, "kind": r.cell.kind, "level": r.cell.level,
@@ -156,7 +167,8 @@ def write(data: dict, out: Path, plots: Path, command: str) -> str:
                                      key=lambda kl: (KINDS.index(kl[0]) if kl[0] in KINDS else 99, kl[1]))
     L = ["# Robustness through the ROS loop: nominal and robust training", "",
          f"<!-- written by scripts/robustness_report.py ({command}); do not edit by hand -->", "",
-         f"{ENV} TD3, the shipped policies in the closed loop (`qmlp robustness --via-ros`: bridge + policy node + "
+         f"{ENV} TD3, the shipped policies (and robust candidates not shipped, from "
+         f"`{CANDIDATES.relative_to(ROOT)}/`) in the closed loop (`qmlp robustness --via-ros`: bridge + policy node + "
          f"recorder, lockstep, one bag per cell, returns from the bags' recorded rewards), {data['episodes']} "
          f"episodes per cell, episode i seeded {data['seed']} + i (seeds no training used)"
          + (f", episodes cut at {data['max_episode_steps']} steps" if data.get("max_episode_steps") else "") + ".",
@@ -189,7 +201,8 @@ def write(data: dict, out: Path, plots: Path, command: str) -> str:
                 continue
             m, s = t[c]
             vals.append(f"{m:,.0f} ({s:,.0f})" + ("" if c[0] == "none" else f", {pct(keeps(t, c))}"))
-        L.append(f"| {n} | {under} | " + " | ".join(vals) + " |")
+        where = "" if meta.get("shipped", True) else " (candidate, not shipped)"
+        L.append(f"| {n}{where} | {under} | " + " | ".join(vals) + " |")
     L.append("")
     # --- the targets -------------------------------------------------------------------------------
     rq, nq = tables.get(f"{ENV}-td3-qmlp-robust"), tables.get(f"{ENV}-td3-qmlp")
@@ -207,6 +220,9 @@ def write(data: dict, out: Path, plots: Path, command: str) -> str:
           f"{verdict(None if nom_rob is None else nom_rob >= TARGET_NOMINAL)} |",
           f"| the nominal Q-MLP at 1 step, for comparison (the issue measured {ISSUE_NOMINAL_KEEP:.0%}) | "
           f"{pct(keeps(nq, one) if nq else None)} | |", ""]
+    if rq and not data["policies"].get(f"{ENV}-td3-qmlp-robust", {}).get("shipped", True):
+        L += ["The robust Q-MLP measured here is a candidate, not shipped: a policy ships (policies/shipped/, "
+              "tests/test_shipped.py's floors) once it meets both targets.", ""]
     # --- the plots ---------------------------------------------------------------------------------
     paths = plot(tables, plots)
     L += ["## Return against latency", "",
@@ -288,6 +304,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(ROOT / "ROBUSTNESS.md"), help="the Markdown file (default ROBUSTNESS.md)")
     ap.add_argument("--json", default=str(JSON_OUT), help=f"the measurement (default {JSON_OUT.relative_to(ROOT)})")
     ap.add_argument("--plots", default=str(PLOTS), help=f"the plots' folder (default {PLOTS.relative_to(ROOT)})")
+    ap.add_argument("--no-candidates", action="store_true", help="only shipped policies (not those in "
+                    f"{CANDIDATES.relative_to(ROOT)})")
     ap.add_argument("--lock", default="/tmp/qmlp-bench.lock",
                     help="hold this file's flock shared during each cell ('' for none; default /tmp/qmlp-bench.lock)")
     a = ap.parse_args(argv)
@@ -295,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.from_json:
         data = json.loads(js.read_text())
     else:
-        files = shipped()
+        files = shipped(candidates=None if a.no_candidates else CANDIDATES)
         if not files:
             sys.exit(f"no shipped {ENV} TD3 policy in {SHIPPED_DIR} ({', '.join(POLICIES)})")
         old = json.loads(js.read_text()) if a.keep and js.is_file() else None

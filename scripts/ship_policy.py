@@ -7,7 +7,9 @@
 writes policies/shipped/<env>-<algo>-<actor>.safetensors (+ .progress.csv, .command), with
 `-robust` before the suffix for a run trained under perturbations (its .command then gives them
 and its observation history), and prints the 10-episode seed-0 evaluation of the shipped file
-(the number issue 8 asks for). `--out`: the run's --out as it was given (seed-batched runs).
+(the number issue 8 asks for). `--out`: the run's --out as it was given (seed-batched runs);
+`--dest DIR`: write into DIR instead of policies/shipped/ (candidates not shipped, e.g.
+results/robustness/candidates/, which scripts/robustness_report.py measures beside the shipped).
 """
 
 from __future__ import annotations
@@ -34,12 +36,12 @@ def perturbation_flags(cfg: dict) -> str:
     return " ".join(out)
 
 
-def main(run_dir: str, seeds: str | None = None, out: str | None = None) -> int:
+def main(run_dir: str, seeds: str | None = None, out: str | None = None, dest_dir: str | None = None) -> int:
     """`seeds`: the run was one seed of `qmlp train --seeds SEEDS` (its command is then that one)."""
     run = Path(run_dir)
     cfg = json.loads((run / "config.json").read_text())
     name = f"{cfg['env']}-{cfg['algo']}-{cfg['actor']}" + ("-robust" if cfg.get("perturbations") else "")
-    dest = ROOT / "policies" / "shipped"
+    dest = Path(dest_dir) if dest_dir else ROOT / "policies" / "shipped"
     dest.mkdir(parents=True, exist_ok=True)
     pol = load_policy(run / "best.safetensors")
     shutil.copyfile(run / "best.safetensors", dest / f"{name}.safetensors")
@@ -66,5 +68,6 @@ if __name__ == "__main__":
     ap.add_argument("run_dir")
     ap.add_argument("--seeds", help="the run was one seed of `qmlp train --seeds SEEDS`")
     ap.add_argument("--out", help="the run's --out as it was given (default: runs/<its directory name>)")
+    ap.add_argument("--dest", help="write into this directory instead of policies/shipped/")
     a = ap.parse_args()
-    sys.exit(main(a.run_dir, a.seeds, a.out))
+    sys.exit(main(a.run_dir, a.seeds, a.out, a.dest))

@@ -48,6 +48,14 @@ def test_all_four_policies_give_the_table_the_targets_and_the_verdict(tmp_path):
     assert len(list((tmp_path / "plots").glob("robustness-ros-*.png"))) == 4
 
 
+def test_a_candidate_not_shipped_is_measured_and_says_so(tmp_path):
+    d = data(list(rr.POLICIES))
+    d["policies"]["HalfCheetah-v5-td3-mlp-robust"]["shipped"] = False
+    text = rr.write(d, tmp_path / "R.md", tmp_path, "cmd")
+    assert "| HalfCheetah-v5-td3-mlp-robust (candidate, not shipped) | obs_latency 0-2; history 3 |" in text
+    assert "| HalfCheetah-v5-td3-qmlp-robust | obs_latency 0-2; history 3 |" in text
+
+
 def test_without_the_robust_policies_the_rows_and_verdict_say_pending(tmp_path):
     text = rr.write(data(["HalfCheetah-v5-td3-qmlp", "HalfCheetah-v5-td3-mlp"]), tmp_path / "R.md", tmp_path, "cmd")
     assert "| HalfCheetah-v5-td3-qmlp-robust | _not shipped yet_ |" in text
@@ -67,7 +75,7 @@ def test_the_generator_runs_through_the_loop_on_the_shipped_policies(ros_domain,
                     "--bags", str(tmp_path / "bags"), "--lock", ""]) == 0
     text = (tmp_path / "R.md").read_text()
     for p in have:
-        assert f"| {p.stem} | " in text
+        assert f"| {p.stem}" in text
         assert (tmp_path / "plots" / f"robustness-ros-{p.stem}.png").is_file()
     assert "episodes cut at 40 steps" in text and "obs latency 1 step" in text and "mass, friction ± 0.1" in text
     again = rr.main(["--from-json", "--json", str(tmp_path / "ros.json"), "--out", str(tmp_path / "R2.md"),
