@@ -46,12 +46,20 @@ def flag(argv: list[str], name: str) -> str | None:
 
 
 def resumable(argv: list[str]) -> list[str] | None:
-    """The `--resume` form of a job if its run directory holds a checkpoint, else None."""
-    out = Path(flag(argv, "--out"))
-    if list(out.glob("checkpoint/latest.json")) or list(out.glob("*/checkpoint/latest.json")):
-        seeds = flag(argv, "--seeds")
-        return ["--resume", str(out)] + (["--seeds", seeds] if seeds else [])
-    return None
+    """The `--resume` form of a job if its own run directory holds a checkpoint, else None.
+
+    A job is found by what names its run directory (`--out`, env, algo, actor, the first seed), never by
+    its `--out` alone: other jobs' runs share that parent directory."""
+    out, seeds = flag(argv, "--out"), flag(argv, "--seeds")
+    if not seeds:  # one seed: --out is the run directory itself
+        run_dir = Path(out) if out else None
+        return ["--resume", out] if run_dir and (run_dir / "checkpoint" / "latest.json").exists() else None
+    first = int(seeds.replace(",", "-").split("-")[0])
+    names = {k: flag(argv, f"--{k}") for k in ("env", "algo", "actor")}
+    run_dir = Path(out or "runs") / f"{names['env']}-{names['algo']}-{names['actor']}-s{first}"
+    if not (run_dir / "checkpoint" / "latest.json").exists():
+        return None
+    return ["--resume", out or "runs", "--seeds", seeds] + [x for k, v in names.items() for x in (f"--{k}", v)]
 
 
 def run(args: argparse.Namespace) -> int:

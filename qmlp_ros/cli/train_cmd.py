@@ -110,6 +110,22 @@ def resolve_config(args: argparse.Namespace):
         raise CLIError(as_flags(str(e))) from None
 
 
+def batch_run_config(args: argparse.Namespace, seed: int) -> Path:
+    """The config.json of the one run of `seed` under args.resume that --env/--algo/--actor (where given) name."""
+    found = sorted(Path(args.resume).glob(f"*-s{seed}/config.json"))
+    named = {k: getattr(args, k) for k in ("env", "algo", "actor") if getattr(args, k, None)}
+    chosen = [f for f in found if all(json.loads(f.read_text()).get(k) == v for k, v in named.items())]
+    if len(chosen) == 1:
+        return chosen[0]
+    which = " ".join(f"--{k} {v}" for k, v in named.items())
+    if not chosen:
+        raise CLIError(f"{args.resume} holds no run directory of seed {seed}{' for ' + which if which else ''} "
+                       f"(found: {', '.join(f.parent.name for f in found) or 'none'}); give --resume the --out "
+                       "of the batched run")
+    raise CLIError(f"{args.resume} holds {len(chosen)} runs of seed {seed} ({', '.join(f.parent.name for f in chosen)}): "
+                   "say which to resume with --env, --algo and --actor")
+
+
 def run_seeds(args: argparse.Namespace) -> int:
     from sim_bridge.envs import EnvError
     from training.config import TrainConfig
@@ -120,14 +136,10 @@ def run_seeds(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise CLIError(str(e)) from None
     if args.resume:
-        cfg_files = [d / "config.json" for d in seed_dirs(args.resume, seeds, TrainConfig())]
-        # the default layout names the dirs by env/algo/actor: find them from what is on disk
-        if not cfg_files[0].is_file() and "{seed}" not in args.resume:
-            found = sorted(Path(args.resume).glob(f"*-s{seeds[0]}/config.json"))
-            if len(found) != 1:
-                raise CLIError(f"{args.resume} holds no single run directory of seed {seeds[0]} "
-                               f"(found {len(found)}); give --resume the --out of the batched run")
-            base = json.loads(found[0].read_text())
+        if "{seed}" in args.resume:
+            cfg_files = [d / "config.json" for d in seed_dirs(args.resume, seeds, TrainConfig())]
+        else:  # the default layout names the dirs by env/algo/actor: find them from what is on disk
+            base = json.loads(batch_run_config(args, seeds[0]).read_text())
             cfg_files = [d / "config.json" for d in seed_dirs(args.resume, seeds, TrainConfig(**base))]
         missing = [str(f.parent) for f in cfg_files if not f.is_file()]
         if missing:

@@ -1,0 +1,67 @@
+"""`qmlp train --seeds S --resume DIR` where DIR holds the batched runs of several actors (as one --out
+shared by a queue of jobs does): it resumes the run that --env/--algo/--actor name, refuses to guess
+when they do not single one out, and never picks the defaults' run unasked. The queue
+(scripts/train_queue.py) builds its --resume form from the job's own run directory."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from qmlp_ros.cli.main import main
+
+TINY = ["--env", "Pendulum-v1", "--start-steps", "100", "--batch-size", "16", "--hidden", "16",
+        "--critic-hidden", "32", "--eval-every", "100", "--eval-episodes", "1", "--checkpoint-every", "100",
+        "--buffer-size", "1000", "--steps", "200", "--seeds", "0"]
+
+
+@pytest.fixture(scope="module")
+def shared_out(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("shared")
+    for actor in ("qmlp", "mlp"):
+        assert main(["train", *TINY, "--actor", actor, "--out", str(out)]) == 0
+    return out
+
+
+def rows(run: Path) -> int:
+    return len((run / "progress.csv").read_text().splitlines()) - 1
+
+
+def test_two_actors_under_one_out_are_not_guessed(shared_out, capsys):
+    assert main(["train", "--seeds", "0", "--resume", str(shared_out), "--steps", "300"]) == 2
+    err = capsys.readouterr().err
+    assert "holds 2 runs of seed 0" in err and "Pendulum-v1-td3-mlp-s0" in err and "--actor" in err
+    assert rows(shared_out / "Pendulum-v1-td3-qmlp-s0") == rows(shared_out / "Pendulum-v1-td3-mlp-s0")  # neither ran on
+
+
+def test_the_named_actor_is_resumed_and_the_other_left_alone(shared_out):
+    before = rows(shared_out / "Pendulum-v1-td3-qmlp-s0")
+    assert main(["train", "--seeds", "0", "--resume", str(shared_out), "--actor", "mlp", "--steps", "300"]) == 0
+    assert rows(shared_out / "Pendulum-v1-td3-mlp-s0") == before + 1  # one more evaluation, at step 300
+    assert rows(shared_out / "Pendulum-v1-td3-qmlp-s0") == before
+
+
+def test_a_name_matching_nothing_says_what_is_there(shared_out, capsys):
+    assert main(["train", "--seeds", "0", "--resume", str(shared_out), "--algo", "sac"]) == 2
+    err = capsys.readouterr().err
+    assert "no run directory of seed 0 for --algo sac" in err and "Pendulum-v1-td3-qmlp-s0" in err
+
+
+def load_queue():
+    spec = importlib.util.spec_from_file_location("train_queue", Path(__file__).parents[1] / "scripts/train_queue.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_queue_resumes_only_a_job_whose_own_run_exists(shared_out):
+    queue = load_queue()
+    job = ["--env", "Pendulum-v1", "--algo", "td3", "--actor", "qmlp", "--seeds", "0-1", "--out", str(shared_out)]
+    assert queue.resumable(job) == ["--resume", str(shared_out), "--seeds", "0-1", "--env", "Pendulum-v1",
+                                    "--algo", "td3", "--actor", "qmlp"]
+    other = ["--env", "Hopper-v5", "--algo", "sac", "--actor", "qmlp", "--seeds", "3-4", "--out", str(shared_out)]
+    assert queue.resumable(other) is None  # another job's runs in the same --out are not this job's
+    assert json.loads((shared_out / "Pendulum-v1-td3-qmlp-s0" / "config.json").read_text())["actor"] == "qmlp"
