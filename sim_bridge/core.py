@@ -136,6 +136,7 @@ class SimCore:
         self.set_dynamics(dynamics or DynamicsRanges())
         self._dyn_rng = episode_rng(self.perturb_seed, seed, DYNAMICS_STREAM)
         self.scales = DynamicsScales()  # this episode's dynamics draw
+        self._raw = np.zeros(self.info.obs_dim)  # the env's last observation, before latency and noise
 
     # --- perturbations, changeable between steps ---------------------------------------------
     @property
@@ -204,6 +205,7 @@ class SimCore:
             self._obs_line.set_delay(k_obs)
             self._act_line.set_delay(k_act)
         raw, _ = self.env.reset(seed=seed)
+        self._raw = np.asarray(raw, np.float64)
         self.episode_return, self.episode_length, self.done = 0.0, 0, False
         obs = self.obs_noise(np.asarray(raw, np.float64))
         self._obs_line.reset(obs)
@@ -256,7 +258,7 @@ class SimCore:
         a, tag = self._act_line.push((given, tag))
         a = self.action_noise(a)
         raw, reward, terminated, truncated, info = self.env.step(a)
-        raw = np.asarray(raw, np.float64)
+        raw = self._raw = np.asarray(raw, np.float64)
         self.counters.steps += 1
         self.episode_return += float(reward)
         self.episode_length += 1
@@ -266,6 +268,33 @@ class SimCore:
         obs = self._obs_line.push(self.obs_noise(raw))
         self.obs_dropped = self.drop.draw()
         return StepResult(obs, float(reward), bool(terminated), bool(truncated), raw, a, info, tag, self.obs_dropped)
+
+    # --- what only the simulator knows (training's privileged critic) -------------------------
+    PRIVILEGED_SCALARS = ("obs_latency_steps", "action_latency_steps", "mass_scale", "friction_scale", "gear_scale")
+
+    @property
+    def privileged_dim(self) -> int:
+        """The length of `privileged_state()`: obs_dim + act_dim x the largest action latency + 5."""
+        return self.info.obs_dim + self.info.act_dim * self.action_latency_range[1] + len(self.PRIVILEGED_SCALARS)
+
+    def privileged_state(self) -> np.ndarray:
+        """What the policy cannot see and the simulator knows, after reset() or step():
+
+            [the env's observation now (before latency and noise),
+             the actions in the action-latency line, oldest first (the next ones MuJoCo applies),
+             padded with zeros to the largest action latency of the range,
+             observation latency, action latency (steps), mass, friction, gear scales]
+
+        With the policy's own input beside it, a critic sees a Markov state under delay and
+        randomized dynamics (the delayed observations are in the policy's history)."""
+        A, n = self.info.act_dim, self.action_latency_range[1]
+        out = np.zeros(self.privileged_dim)
+        out[: self.info.obs_dim] = self._raw
+        for i, (a, _tag) in enumerate(self._act_line.pending()[:n]):
+            out[self.info.obs_dim + i * A : self.info.obs_dim + (i + 1) * A] = a
+        out[self.info.obs_dim + n * A :] = (self._obs_line.delay, self._act_line.delay, self.scales.mass_scale,
+                                            self.scales.friction_scale, self.scales.gear_scale)
+        return out
 
     def close(self) -> None:
         self.env.close()

@@ -78,6 +78,10 @@ class DelayLine:
             self._q.appendleft(self._q[0] if self._q else self._fill)
         self.delay = delay
 
+    def pending(self) -> list:
+        """What is in the line, oldest first: the next `delay` items `push` will return."""
+        return list(self._q)
+
     def push(self, item):
         if self.delay == 0:
             return item

@@ -77,6 +77,8 @@ class TrainConfig:
     """torch intra-op threads: 1 suits runs two at a time on 2 cores; 2 makes a lone run on an otherwise idle 2-core machine ~1.4x faster (benchmarks/README.md)"""
     obs_history: int = 1
     """K: the actor and the critics see the last K observations and the last K - 1 actions (policies.history), which lets a policy act under delay; 1 = the observation alone"""
+    privileged_critic: bool = False
+    """asymmetric actor-critic: the critics also see what only the simulator knows (the current observation before latency and noise, the actions still in the latency line, this episode's latencies and dynamics scales: SimCore.privileged_state); the actor, and so the policy file, sees what it always sees. Makes the value function Markov under delay, the way robot-learning work trains for latency and randomized dynamics; training only, nothing changes at deployment"""
     perturbations: dict = field(default_factory=dict)
     """the training env's perturbations, sim_bridge.params.TRAIN_PERTURBATIONS names (the bridge's settings; latencies also [lo, hi], drawn per episode): experience is collected under them and every evaluation runs once nominal and once under them. `qmlp train` sets it from its perturbation flags"""
 
@@ -116,11 +118,13 @@ class TrainConfig:
         return self
 
     def to_json_dict(self) -> dict:
-        """The config as config.json holds it: obs_history, perturbations and env_kwargs only where they are set, so a
-        run without them writes the config.json it wrote before they existed."""
+        """The config as config.json holds it: obs_history, privileged_critic, perturbations and env_kwargs only
+        where they are set, so a run without them writes the config.json it wrote before they existed."""
         d = asdict(self)
         if self.obs_history == 1:
             d.pop("obs_history")
+        if not self.privileged_critic:
+            d.pop("privileged_critic")
         if not self.perturbations:
             d.pop("perturbations")
         if not self.env_kwargs:  # likewise: a run without env options writes the config.json it wrote before

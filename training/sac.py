@@ -30,8 +30,8 @@ class SAC(StackedAgent):
     critic_init = "xavier"
 
     def __init__(self, cfg: TrainConfig, spec: ActorSpec, low, high, generators: list[torch.Generator],
-                 seeds: list[int] | None = None) -> None:
-        super().__init__(cfg, spec, low, high, generators, seeds)
+                 seeds: list[int] | None = None, critic_obs_dim: int | None = None) -> None:
+        super().__init__(cfg, spec, low, high, generators, seeds, critic_obs_dim)
         self.alpha_flat = FlatParams({"log_alpha": (self.K,)})
         self.alpha_flat.data.fill_(math.log(cfg.init_alpha))
         self.log_alpha = self.alpha_flat.p["log_alpha"]
@@ -64,7 +64,7 @@ class SAC(StackedAgent):
         alpha = self.log_alpha.exp().view(K, 1, 1)
         # --- critic: y = r + gamma (1 - terminal) (min_i Q'_i(s', a') - alpha log pi(a'|s')) ---
         pa = actor.flat.p
-        next_a, next_logp, _ = actor.sample(pa, b.next_obs, self.randn(B))
+        next_a, next_logp, _ = actor.sample(pa, self.actor_obs(b.next_obs), self.randn(B))
         q_next, _ = Q.forward(self.critic_target.p, critic_input(b.next_obs, next_a, 2))
         soft_next = torch.addcmul(q_next.view(K, 2, B, 1).amin(1), alpha, next_logp, value=-1.0)
         y = torch.addcmul(b.reward, b.not_done, soft_next, value=cfg.gamma)
@@ -73,7 +73,7 @@ class SAC(StackedAgent):
         Q.backward(pc, saved, diff.mul_(2.0 / B).view(2 * K, B, 1), self.critic.flat.g)
         self.critic_opt.step()
         # --- actor: minimise alpha log pi(a|s) - min_i Q_i(s, a), a ~ pi(.|s) reparameterised ---
-        a, logp, a_saved = actor.sample(pa, b.obs, self.randn(B))
+        a, logp, a_saved = actor.sample(pa, self.actor_obs(b.obs), self.randn(B))
         q, saved = Q.forward(pc, critic_input(b.obs, a, 2))
         q = q.view(K, 2, B, 1)
         q_min = q.amin(1, keepdim=True)

@@ -203,7 +203,7 @@ class StackedAgent:
     opts: dict[str, tuple[Adam, FlatParams]]
 
     def __init__(self, cfg, spec: ActorSpec, low, high, generators: list[torch.Generator],
-                 seeds: list[int] | None) -> None:
+                 seeds: list[int] | None, critic_obs_dim: int | None = None) -> None:
         from policies.networks import make_actor
 
         from .critics import StackedCritics, critic_init
@@ -211,22 +211,33 @@ class StackedAgent:
         self.cfg, self.spec, self.gens = cfg, spec, list(generators)
         self.K = K = len(self.gens)
         self.actor = StackedActor(spec, K, low, high)
-        # the critics see what the actor sees (with an observation history, the history)
-        self.critic = StackedCritics(spec.input_dim, spec.act_dim, cfg.critic_hidden, 2 * K)
+        # the critics see what the actor sees (with an observation history, the history), and with a
+        # privileged critic (critic_obs_dim > the actor's input) the simulator's state after it: a batch's obs
+        # columns are [actor input | privileged state], and the actor reads the first spec.input_dim of them
+        c_dim = spec.input_dim if critic_obs_dim is None else int(critic_obs_dim)
+        if c_dim < spec.input_dim:
+            raise ValueError(f"critic_obs_dim must be >= the actor's input ({spec.input_dim}), got {c_dim}")
+        self.critic = StackedCritics(c_dim, spec.act_dim, cfg.critic_hidden, 2 * K)
         for k in range(K):
             if seeds is not None:
                 torch.manual_seed(seeds[k])
             self.actor.set_member(k, make_actor(spec, low, high, cfg.init).state_dict())
             for j in range(2):
-                self.critic.set_member(2 * k + j, critic_init(spec.input_dim, spec.act_dim, cfg.critic_hidden,
+                self.critic.set_member(2 * k + j, critic_init(c_dim, spec.act_dim, cfg.critic_hidden,
                                                               self.critic_init))
         self.critic_target = self.critic.flat.clone()
         self.actor_opt = Adam(self.actor.flat, cfg.actor_lr)
         self.critic_opt = Adam(self.critic.flat, cfg.critic_lr)
-        self.obs_dim, self.act_dim = spec.input_dim, spec.act_dim
+        self.obs_dim, self.act_dim = c_dim, spec.act_dim
+        """obs_dim: the width of a batch's obs (what the critics read); the actor's input is spec.input_dim"""
+        self.actor_in = spec.input_dim
         self.updates = 0
         self._for_losses: dict = {}
         """what the last update leaves for `losses()` (computed only when asked: evaluations)"""
+
+    def actor_obs(self, obs: Tensor) -> Tensor:
+        """The actor's columns of a batch's obs (all of them without a privileged critic: the same tensor)."""
+        return obs if self.actor_in == self.obs_dim else obs[..., : self.actor_in]
 
     def randn(self, B: int) -> Tensor:
         """(K, B, act_dim) standard normal draws, seed k's from seed k's generator."""

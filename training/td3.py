@@ -29,8 +29,8 @@ class TD3(StackedAgent):
     critic_init = "torch"
 
     def __init__(self, cfg: TrainConfig, spec: ActorSpec, low, high, generators: list[torch.Generator],
-                 seeds: list[int] | None = None) -> None:
-        super().__init__(cfg, spec, low, high, generators, seeds)
+                 seeds: list[int] | None = None, critic_obs_dim: int | None = None) -> None:
+        super().__init__(cfg, spec, low, high, generators, seeds, critic_obs_dim)
         self.actor_target = self.actor.flat.clone()
         scale = self.actor.scale
         self.noise_std, self.noise_clip = cfg.target_noise * scale, cfg.noise_clip * scale
@@ -72,7 +72,8 @@ class TD3(StackedAgent):
         # --- critic: y = r + gamma (1 - terminal) min_i Q'_i(s', pi'(s') + clipped noise) ---
         noise = self.randn(B).mul_(self.noise_std)
         noise = torch.maximum(torch.minimum(noise, self.noise_clip), self._neg_noise_clip)
-        next_a = torch.clamp(actor.forward(self.actor_target.p, b.next_obs) + noise, actor.low, actor.high)
+        next_a = actor.forward(self.actor_target.p, self.actor_obs(b.next_obs))
+        next_a = torch.clamp(next_a + noise, actor.low, actor.high)
         q_next, _ = Q.forward(self.critic_target.p, critic_input(b.next_obs, next_a, 2))
         y = torch.addcmul(b.reward, b.not_done, q_next.view(K, 2, B, 1).amin(1), value=cfg.gamma)
         q, saved = Q.forward(pc, critic_input(b.obs, b.action, 2))
@@ -85,7 +86,7 @@ class TD3(StackedAgent):
             return
         # --- actor: maximise Q1(s, pi(s)); backpropagate through Q1 to the action, then the actor ---
         pa = actor.flat.p
-        a, a_saved = actor.forward_train(pa, b.obs)
+        a, a_saved = actor.forward_train(pa, self.actor_obs(b.obs))
         q1p = self._q1p
         q1, saved = Q.forward(q1p, critic_input(b.obs, a, 1))
         dx = Q.backward(q1p, saved, torch.full_like(q1, -1.0 / B), None, need_input_grad=True)

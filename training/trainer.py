@@ -24,6 +24,9 @@ run draws what an uninterrupted one draws. With perturbations, each evaluation r
 (progress.csv's eval_* columns, the paper's, which also choose best.safetensors) and under the
 training perturbations (perturbed_* columns, seeds s + 20_000 + i). With `obs_history` K > 1 the
 actor and the critics see policies.history's input (the last K observations, K - 1 actions sent).
+With `privileged_critic` the critics also see SimCore.privileged_state() (the observation before
+latency and noise, the actions in the latency line, the episode's latencies and dynamics scales):
+asymmetric actor-critic. The buffer stores [actor input | privileged state] as one observation.
 
 Same seed, same machine: the same progress.csv (but for the wall-time columns), killed
 and resumed or not. Checkpoints are taken per seed, at that seed's first episode end after
@@ -98,12 +101,13 @@ def actor_spec(cfg: TrainConfig, obs_dim: int, act_dim: int) -> ActorSpec:
 
 
 def make_agent(cfg: TrainConfig, spec: ActorSpec, low, high, generators: list[torch.Generator],
-               seeds: list[int] | None = None):
-    """TD3 or SAC for len(generators) seeds; `seeds` (one per generator) seeds each one's initialisation."""
+               seeds: list[int] | None = None, critic_obs_dim: int | None = None):
+    """TD3 or SAC for len(generators) seeds; `seeds` (one per generator) seeds each one's initialisation;
+    `critic_obs_dim` (default the actor's input) is what the critics read (a privileged critic: more)."""
     from .sac import SAC
     from .td3 import TD3
 
-    return (TD3 if cfg.algo == "td3" else SAC)(cfg, spec, low, high, generators, seeds)
+    return (TD3 if cfg.algo == "td3" else SAC)(cfg, spec, low, high, generators, seeds, critic_obs_dim)
 
 
 def numpy_actor_of(agent, k: int = 0) -> NumpyActor:
@@ -204,8 +208,11 @@ class Trainer:
         self.low = np.asarray(self.info.action_low, np.float32)
         self.high = np.asarray(self.info.action_high, np.float32)
         gens = [r.gen for r in self.runs]
-        self.agent = make_agent(cfg, self.spec, self.low, self.high, gens, self.seeds)
-        self.buffer = ReplayBuffer(self.spec.input_dim, self.info.act_dim, cfg.buffer_size, gens)
+        self.privileged = bool(cfg.privileged_critic)
+        self.obs_width = self.spec.input_dim + (self.runs[0].core.privileged_dim if self.privileged else 0)
+        """a stored observation: the actor's input, then (privileged critic) SimCore.privileged_state()"""
+        self.agent = make_agent(cfg, self.spec, self.low, self.high, gens, self.seeds, self.obs_width)
+        self.buffer = ReplayBuffer(self.obs_width, self.info.act_dim, cfg.buffer_size, gens)
         self.eval_core = SimCore(cfg.env, env_kwargs=env_kwargs)
         self.perturbed_core = SimCore(cfg.env, env_kwargs=env_kwargs, **perturb) if cfg.perturbations else None
         self.layout = card_layout_of(cfg.env, cfg.env_kwargs)
@@ -213,6 +220,11 @@ class Trainer:
         self.t = 0
         self._evaluated: tuple[int, list[EvalResult], list[EvalResult | None]] | None = None
         """(agent.updates, nominal results, perturbed results) of the last evaluation: unchanged actors need no second one"""
+
+    def _stored(self, r: SeedRun, x: np.ndarray) -> np.ndarray:
+        """The observation the buffer stores for the actor input `x`: x itself, or with a privileged critic
+        x followed by what the simulator knows now (SimCore.privileged_state)."""
+        return np.concatenate([x, r.core.privileged_state()]) if self.privileged else x
 
     # --- the run --------------------------------------------------------------------
     def run(self) -> list[dict]:
@@ -222,14 +234,15 @@ class Trainer:
         assert learning_starts is not None, "a resolved config sets learning_starts"
         states = [load_checkpoint(r.run_dir) for r in self.runs]
         resumed = any(s is not None for s in states)
-        obs = np.zeros((K, self.spec.input_dim), np.float32)
+        obs = np.zeros((K, self.obs_width), np.float32)
         if resumed:
             obs = self._restore(states)
         else:
             for k, r in enumerate(self.runs):
                 (r.run_dir / "config.json").write_text(json.dumps(r.cfg.to_json_dict(), indent=2))
                 r.progress = ProgressLog(r.run_dir / "progress.csv", perturbed=self.perturbed_core is not None)
-                obs[k] = r.history.start(r.core.reset(seed=r.cfg.seed, streams_seed=train_streams_seed(r.cfg.seed, 0)))
+                obs[k] = self._stored(r, r.history.start(r.core.reset(seed=r.cfg.seed,
+                                                                         streams_seed=train_streams_seed(r.cfg.seed, 0))))
         from torch.utils.tensorboard import SummaryWriter
 
         for r in self.runs:
@@ -252,13 +265,14 @@ class Trainer:
                     for k, rng in enumerate(rngs):
                         action[k] = rng.uniform(self.low, self.high)
                 else:
-                    action = self.agent.act(obs, rngs)
+                    action = self.agent.act(np.ascontiguousarray(obs[:, : self.spec.input_dim]) if self.privileged
+                                            else obs, rngs)
                 ends = []
                 for k, core in enumerate(cores):
                     if core.obs_dropped:  # the step applies the held action: that is the one stored and recorded
                         action[k] = core.held_action
                     res = core.step(action[k], checked=True)
-                    next_obs[k] = self.runs[k].history.step(action[k], res.obs)
+                    next_obs[k] = self._stored(self.runs[k], self.runs[k].history.step(action[k], res.obs))
                     reward[k], terminated[k] = res.reward, res.terminated
                     self.runs[k].ep_ret += res.reward
                     if res.terminated or res.truncated:
@@ -286,7 +300,8 @@ class Trainer:
                     if self.t >= r.next_ckpt or self.t >= cfg.steps:
                         self._checkpoint(k)
                         r.next_ckpt = (self.t // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-                    obs[k] = r.history.start(r.core.reset(streams_seed=train_streams_seed(r.cfg.seed, r.episodes)))
+                    obs[k] = self._stored(r, r.history.start(r.core.reset(
+                        streams_seed=train_streams_seed(r.cfg.seed, r.episodes))))
                     r.ep_ret = 0.0
         finally:
             if bar is not None:
@@ -389,7 +404,7 @@ class Trainer:
                              "from one common step. Resume each seed alone with qmlp train --resume DIR")
         have = [s for s in states if s is not None]  # all of them (one common step, and not "none")
         self.t = int(have[0]["t"])
-        obs = np.zeros((self.K, self.spec.input_dim), np.float32)
+        obs = np.zeros((self.K, self.obs_width), np.float32)
         for k, (r, st) in enumerate(zip(self.runs, have, strict=True)):
             r.episodes, r.best_return, r.last_eval = int(st["episodes"]), float(st["best_return"]), st["last_eval"]
             r.wall_offset = float(st["wall"])
@@ -400,7 +415,8 @@ class Trainer:
                                      perturbed=self.perturbed_core is not None)
             r.core.reset(seed=r.cfg.seed)  # make the env usable, then put its RNG where it was
             r.core.env.unwrapped.np_random.bit_generator.state = st["env_rng"]
-            obs[k] = r.history.start(r.core.reset(streams_seed=train_streams_seed(r.cfg.seed, r.episodes)))
+            obs[k] = self._stored(r, r.history.start(r.core.reset(
+                streams_seed=train_streams_seed(r.cfg.seed, r.episodes))))
             r.ckpt_step = self.t
         self.buffer.load([r.run_dir / "checkpoint" / "buffer" for r in self.runs], int(have[0]["buffer_total"]))
         if self.batch:
