@@ -12,7 +12,7 @@ Topics
 | /qmlp/action | sensor_msgs/JointState | loop | out | one per valid observation |
 | /qmlp/active_policy | std_msgs/String (JSON) | latched (transient local) | out | at start and every swap |
 | /qmlp/policy_status | std_msgs/String (JSON) | latched | out | 1 Hz and at exit |
-| /diagnostics | diagnostic_msgs/DiagnosticArray | diagnostics (reliable, keep last 10) | out | 1 Hz (qmlp_ros.diagnostics) |
+| /diagnostics | diagnostic_msgs/DiagnosticArray | diagnostics (reliable, keep last 10) | out | 1 Hz (sim_bridge.diagnostics) |
 
 An action's header.stamp is the stamp of the observation it answers; its `effort` is the
 action (the env's units), `name` is empty. See sim_bridge/topics.py for the convention.
@@ -72,7 +72,7 @@ import threading
 import time
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.callback_groups import CallbackGroup
 from rclpy.duration import Duration
@@ -82,9 +82,10 @@ from std_msgs.msg import String
 
 from policies.history import reset_policy
 from sim_bridge import topics
+from sim_bridge.diagnostics import Report, Reporter
+from sim_bridge.diagnostics_msg import diagnostic_array as report_to_msg
 from sim_bridge.ros_process import Pump, run_node
 
-from .diagnostics import Report, Reporter
 from .policy_swap import Candidate, SwapRejected, validate
 
 LATENCY_WINDOW = 4096
@@ -123,11 +124,7 @@ def declare_shared_parameters(node: Node) -> None:
 
 def diagnostic_array(node: Node, report: Report) -> DiagnosticArray:
     """A diagnostics.Report as the /diagnostics message, stamped with the node's clock."""
-    st = DiagnosticStatus(level=bytes([report.level]), name=report.name, message=report.message,
-                          hardware_id=report.hardware_id, values=[KeyValue(key=k, value=v) for k, v in report.values])
-    msg = DiagnosticArray(status=[st])
-    msg.header.stamp = node.get_clock().now().to_msg()
-    return msg
+    return report_to_msg(report, node.get_clock().now().nanoseconds)
 
 
 class PolicyNode(Node):

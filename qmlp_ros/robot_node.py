@@ -127,10 +127,10 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from policies.history import reset_policy
 from policies.layout import LayoutError, ObservationLayout, OdomState
 from sim_bridge import topics
+from sim_bridge.diagnostics import Reporter, Window
 from sim_bridge.layouts import policy_layout
 from sim_bridge.ros_process import Pump
 
-from .diagnostics import Reporter, percentiles_ms
 from .policy_node import CONTROL_WAIT_S, LATENCY_WINDOW, ControlPath, declare_shared_parameters, diagnostic_array
 from .policy_swap import Candidate, SwapRejected, validate
 from .robot_interface import (
@@ -151,21 +151,6 @@ _TYPES = {"bool": ParameterType.PARAMETER_BOOL, "int": ParameterType.PARAMETER_I
 SUCCESS, FAILURE = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE
 WAIT_FOR_SUBSCRIBERS_S = 30.0
 """autostart with wait_for_command_subscribers: the longest wait for them before activating anyway (logged)"""
-
-
-class Window:
-    """The last LATENCY_WINDOW durations (s), for percentiles."""
-
-    def __init__(self) -> None:
-        self._v = np.zeros(LATENCY_WINDOW)
-        self.n = 0
-
-    def add(self, seconds: float) -> None:
-        self._v[self.n % LATENCY_WINDOW] = seconds
-        self.n += 1
-
-    def percentiles(self) -> dict[str, float]:
-        return percentiles_ms(self._v[: min(self.n, LATENCY_WINDOW)])
 
 
 class RobotPolicyNode(LifecycleNode):
@@ -211,7 +196,7 @@ class RobotPolicyNode(LifecycleNode):
         self._last_log: dict[str, float] = {}
         self.counts = {"commands": 0, "zero_commands": 0, "states_while_inactive": 0, "ignored_unconfigured": 0,
                        "non_finite_actions": 0, "swaps": 0, "rejected_swaps": 0, "late_commands": 0}
-        self._latency, self._age, self._lateness = Window(), Window(), Window()
+        self._latency, self._age, self._lateness = (Window(LATENCY_WINDOW) for _ in range(3))
         self._reporter = Reporter(f"{self.get_name()}: policy", "states", "commands",
                                   [f"rejected_{k}" for k in REJECT_KINDS] + [f"withheld_{k}" for k in WITHHELD_KINDS]
                                   + ["non_finite_actions", "rejected_swaps", "late_commands"])

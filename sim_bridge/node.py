@@ -18,6 +18,7 @@ Usage:
 | /qmlp/episode        | std_msgs/String          | events  | episode start and end     | JSON, below |
 | /qmlp/perturbations  | std_msgs/String          | latched | start and every change    | JSON: all perturbation settings and this episode's dynamics draw |
 | /qmlp/bridge_status  | std_msgs/String          | latched | 1 Hz, on pause, at exit   | JSON counters, below |
+| /diagnostics         | diagnostic_msgs/DiagnosticArray | diagnostics | with each bridge_status | one DiagnosticStatus `sim_bridge: bridge` (below); both interfaces |
 
 With `interface robot` (read-only) the bridge plays the robot, and /qmlp/observation and /qmlp/action
 are neither published nor read:
@@ -56,6 +57,19 @@ missing, dropped, stale, overruns, unstamped (robot interface), steps_per_s (sin
 seconds since the first episode began), and in realtime
 period_error_ms {n, p50, p90, p99, max, within_1ms} (tick time minus its scheduled time, last 2000
 ticks; within_1ms: the fraction of ticks at most 1 ms off).
+
+`/diagnostics` (sim_bridge/diagnostics.py; stamped with the sim time of the latest message): one
+DiagnosticStatus named `<node name>: bridge`, hardware_id the env id. Level OK while stepping cleanly
+or not stepping by design (waiting for a policy, paused, done), WARN when in the last period an
+action (command) was rejected or stale, a command unstamped, a step went to the watchdog or ran on
+a late or missing action, a realtime tick overran, or no valid action came while stepping; ERROR
+when every step of the period was the watchdog's safe action. Values: state (waiting, running,
+paused, done, stopped), mode, interface, command_interface (robot), env, sim_time, episode,
+`<actions|commands>_per_s` and `steps_per_s` over the period, the cumulative counters of
+bridge_status plus `actions` (qmlp) or `commands` (robot): the valid answers taken, and
+`answer_latency_ms_p50/p95/p99/max` (wall time from publishing an observation or state to taking
+the valid action or command that answers it, the last 4096), in realtime `period_error_ms_*`
+and `within_1ms` as in bridge_status.
 
 ## Stepping
 The rules below are `sim_bridge/stepper.py`'s (`Stepper`, fed with wall time and messages, no
@@ -143,6 +157,7 @@ import time
 from typing import Any, cast
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.duration import Duration
@@ -155,6 +170,8 @@ from std_srvs.srv import SetBool, Trigger
 
 from . import topics as T
 from .core import SimCore, episode_seed
+from .diagnostics import Reporter, Window
+from .diagnostics_msg import diagnostic_array
 from .envs import EnvError, parse_env_kwargs
 from .joints import joint_reader
 from .odometry import free_base_odometry
@@ -182,6 +199,11 @@ STATUS_PERIOD_S = 1.0
 LOG_THROTTLE_S = 1.0
 SETTLE_S = 0.2
 """lockstep start: wall seconds between seeing the policy's endpoints and the first observation"""
+
+
+DIAGNOSTIC_PROBLEMS = ("rejected", "stale", "unstamped", "watchdog", "late", "missing", "overruns")
+"""bridge counters whose growth makes /diagnostics WARN (dropped and clipped are perturbations and the
+action rule at work, reported but not warned of)"""
 
 
 class BridgeError(ValueError):
@@ -261,6 +283,7 @@ class BridgeNode(Node):
         self.pub_episode = self.create_publisher(String, T.EPISODE, T.qos("events"))
         self.pub_perturb = self.create_publisher(String, T.PERTURBATIONS, T.qos("latched"))
         self.pub_status = self.create_publisher(String, T.BRIDGE_STATUS, T.qos("latched"))
+        self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS, T.qos("diagnostics"))
         if self.robot:  # forward_command_controller's QoS (the policy node's command writer)
             self.sub_action = self.create_subscription(Float64MultiArray, T.EFFORT_COMMANDS, self._on_command,
                                                        T.robot_qos("command"))
@@ -304,6 +327,12 @@ class BridgeNode(Node):
         self._status_since = (0, time.monotonic())  # (core steps, wall) at the last published status
         self._started_wall: float | None = None  # when the first episode began
         self._perturb_json: str | None = None
+        # --- diagnostics: the valid answers taken, and how long after its state each came -------
+        self.answers = 0
+        self._sent: tuple[int, float] = (NO_STAMP, 0.0)  # (stamp, perf_counter) of the latest state published
+        self._answer_latency = Window()
+        self._reporter = Reporter(f"{self.get_name()}: bridge", "commands" if self.robot else "actions", "steps",
+                                  DIAGNOSTIC_PROBLEMS, hardware_id=env_id, idle="not stepping", fallback="watchdog")
 
     # --- parameters ------------------------------------------------------------------------
     def _declare_config(self) -> BridgeConfig:
@@ -371,6 +400,8 @@ class BridgeNode(Node):
     def _on_command(self, msg: Float64MultiArray) -> None:
         label = msg.layout.dim[0].label if msg.layout.dim else ""
         r = self.stepper.on_command(label, msg.data, time.monotonic())
+        if r.verdict is Verdict.TAKEN:
+            self._answered(r.stamp_ns)
         if r.verdict is Verdict.UNSTAMPED:
             self.get_logger().info(f"command ignored: {r.reason}", throttle_duration_sec=LOG_THROTTLE_S)
         elif r.verdict is Verdict.STALE:
@@ -381,6 +412,13 @@ class BridgeNode(Node):
         elif r.clipped:
             self.get_logger().info("command outside the action bounds: clipped", throttle_duration_sec=LOG_THROTTLE_S)
 
+    def _answered(self, stamp_ns: int) -> None:
+        """A valid answer to `stamp_ns` was taken: counted, and timed if it answers the latest state sent."""
+        self.answers += 1
+        sent_ns, sent_t = self._sent
+        if stamp_ns == sent_ns:
+            self._answer_latency.add(time.perf_counter() - sent_t)
+
     def _on_policy_status(self, msg: String) -> None:
         with contextlib.suppress(ValueError, AttributeError):  # not a qmlp policy status: keep the last
             self._policy_state = str(json.loads(msg.data).get("state", ""))
@@ -388,6 +426,8 @@ class BridgeNode(Node):
     def _on_action(self, msg: JointState) -> None:
         ns = T.stamp_to_ns(msg.header.stamp)
         r = self.stepper.on_action(ns, msg.effort, time.monotonic())
+        if r.verdict is Verdict.TAKEN:
+            self._answered(ns)
         if r.verdict is Verdict.STALE:
             self.get_logger().info(f"stale action (stamp {ns / 1e9:.3f} s; current observation "
                                    f"{self.stepper.obs_ns / 1e9:.3f} s): ignored", throttle_duration_sec=LOG_THROTTLE_S)
@@ -593,6 +633,7 @@ class BridgeNode(Node):
         _stamp(j.header.stamp, ns)
         j.position, j.velocity, j.effort = self.joints.read()
         self.pub_joints.publish(j)
+        self._sent = (ns, time.perf_counter())
 
     def _publish_observation(self, obs: np.ndarray, ns: int, terminal: bool = False) -> None:
         if not self.stepper.observe(ns, terminal):
@@ -604,6 +645,7 @@ class BridgeNode(Node):
         self._episode_start = False
         m.position = obs
         self.pub_obs.publish(m)
+        self._sent = (ns, time.perf_counter())
 
     def _publish_joints_and_clock(self, ns: int) -> None:
         m = self.msg_joints
@@ -702,15 +744,35 @@ class BridgeNode(Node):
         return d
 
     def _publish_status(self, state: str | None = None) -> None:
-        """Publish the status; its steps_per_s counts from the previous one."""
+        """Publish the status and /diagnostics; the status's steps_per_s counts from the previous one."""
         now = time.monotonic()
-        self.pub_status.publish(String(data=json.dumps(self.status(state, now))))
+        st = self.status(state, now)
+        self.pub_status.publish(String(data=json.dumps(st)))
         self._status_since = (self.core.counters.steps, now)
+        self.pub_diag.publish(diagnostic_array(self.diagnostics(st, now), self.t_ns))
+
+    def diagnostics(self, status: dict, now: float):
+        """The /diagnostics Report (module docstring) for `status` (self.status()'s) at wall time `now`."""
+        state = "waiting" if self._started_wall is None and status["state"] == "running" else status["state"]
+        answers = "commands" if self.robot else "actions"
+        counts = {k: status[k] for k in ("steps", "episodes", "interrupted", "rejected", "clipped", "watchdog", "late",
+                                         "missing", "dropped", "stale", "overruns", "unstamped")}
+        counts[answers] = self.answers
+        extra: dict[str, object] = {"mode": self.cfg.mode, "interface": self.cfg.interface}
+        if self.robot:
+            extra["command_interface"] = self.cfg.command_interface
+        extra |= {"env": self.core.env_id, "sim_time": status["sim_time"], "episode": status["episode"]}
+        latency = {"answer_latency_ms": self._answer_latency.percentiles()}
+        period = status.get("period_error_ms")
+        if period:
+            extra["within_1ms"] = period["within_1ms"]
+            latency["period_error_ms"] = {q: period[q] for q in ("p50", "p90", "p99", "max")}
+        return self._reporter.report(now, state, state == "running", counts, extra, latency)
 
     def finish(self) -> None:
         """Publish the last status and give subscribers a moment to receive what was sent."""
         self._publish_status("done" if self.done else "stopped")
-        for pub in (self.pub_step, self.pub_episode, self.pub_status):
+        for pub in (self.pub_step, self.pub_episode, self.pub_status, self.pub_diag):
             pub.wait_for_all_acked(Duration(seconds=1.0))
 
     def close(self) -> None:

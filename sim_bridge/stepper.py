@@ -210,6 +210,8 @@ class ActionResult(NamedTuple):
     clipped: bool = False
     reason: str = ""
     """REJECTED: why"""
+    stamp_ns: int = NO_STAMP
+    """TAKEN: the stamp of the observation (state) the action answers"""
 
 
 class Stepper:
@@ -326,7 +328,7 @@ class Stepper:
             self.answer = (a, clipped)
         else:
             self.latest, self.latest_new = (a, stamp_ns, clipped), True
-        return ActionResult(Verdict.TAKEN, clipped)
+        return ActionResult(Verdict.TAKEN, clipped, stamp_ns=stamp_ns)
 
     def command_action(self, data: Sequence[float]) -> np.ndarray:
         """The action a robot-interface command's data stand for: effort / gear (effort), or the data

@@ -71,6 +71,10 @@ class TopicSpec:
     publisher: str
 
 
+DIAGNOSTICS = "/diagnostics"
+DIAGNOSTICS_QOS_DOC = ("reliable, volatile, keep last 10: what diagnostic_aggregator, rqt_robot_monitor and "
+                       "Foxglove read")
+
 QOS_DOC = {
     "loop": "reliable, volatile, keep last 5000: the control loop. A reliable writer can resend only what it "
             "still holds: 5000 samples ride out 3-5 s of a descheduled reader at lockstep rates (on a 2-core "
@@ -81,6 +85,7 @@ QOS_DOC = {
              "source subscribes best-effort, which matches a reliable writer)",
     "latched": "reliable, transient local, keep last 1: late joiners (the recorder) get the current value",
     "events": "reliable, transient local, keep last 100: episode boundaries, none lost to a late recorder",
+    "diagnostics": DIAGNOSTICS_QOS_DOC,
 }
 
 TOPICS = (
@@ -99,6 +104,11 @@ TOPICS = (
     TopicSpec(EPISODE, "std_msgs/msg/String", "events", "per episode start and end", "JSON", "bridge"),
     TopicSpec(PERTURBATIONS, "std_msgs/msg/String", "latched", "at start and on every change", "JSON", "bridge"),
     TopicSpec(BRIDGE_STATUS, "std_msgs/msg/String", "latched", "1 Hz, on pause and at exit", "JSON counters", "bridge"),
+    TopicSpec(DIAGNOSTICS, "diagnostic_msgs/msg/DiagnosticArray", "diagnostics",
+              "1 Hz (bridge: with each bridge_status)",
+              "one DiagnosticStatus per node (`sim_bridge: bridge`, `policy_node: policy`): level, message, key/value "
+              "state, counters, rates, latency percentiles (sim_bridge/diagnostics.py); both interfaces",
+              "bridge, policy node"),
     TopicSpec(ACTIVE_POLICY, "std_msgs/msg/String", "latched", "at start and on every swap", "JSON", "policy node"),
     TopicSpec(POLICY_STATUS, "std_msgs/msg/String", "latched", "1 Hz and at exit", "JSON counters", "policy node"),
     TopicSpec(RECORDER_STATUS, "std_msgs/msg/String", "latched", "1 Hz and at exit (not recorded)",
@@ -115,6 +125,8 @@ def qos(kind: str, reader: bool = False):
     """The rclpy QoSProfile for a QOS key; `reader=True` for the loop's own subscriptions (READER_DEPTH)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+    if kind == "diagnostics":
+        return robot_qos(kind)
     depth = {"loop": 5000, "clock": 5000, "latched": 1, "events": 100}[kind]
     if reader and kind in ("loop", "clock"):
         depth = READER_DEPTH
@@ -151,12 +163,11 @@ def ns_to_seconds(ns: int) -> float:
 
 
 # --- the robot interface (issue 13): the standard topics a robot's drivers speak ------------------
-# Not in TOPICS: these are the policy node's `interface robot` topics, and the bridge's when it plays
-# the robot (its `interface robot`: /joint_states and /odom out, with the loop's QoS, commands in); the
-# README's robot-interface table is written from ROBOT_TOPICS.
+# Not in TOPICS (but /joint_states and /diagnostics, which both interfaces have): these are the policy node's
+# `interface robot` topics, and the bridge's when it plays the robot (its `interface robot`: /joint_states and
+# /odom out, with the loop's QoS, commands in); the README's robot-interface table is written from ROBOT_TOPICS.
 ODOM = "/odom"
 EFFORT_COMMANDS = "/effort_controller/commands"
-DIAGNOSTICS = "/diagnostics"
 
 ROBOT_QOS_DOC = {
     "state": "reliable, volatile, keep last 10: what ros2_control's joint_state_broadcaster offers (the system "
@@ -168,8 +179,7 @@ ROBOT_QOS_DOC = {
                "writer keeps the last 5000, as the loop's writers do (depth is no part of QoS matching): with depth "
                "10 a recorder held up for 10 ms at lockstep rates lost commands (354 of 1,002 on a loaded 2-core "
                "machine)",
-    "diagnostics": "reliable, volatile, keep last 10: what diagnostic_aggregator, rqt_robot_monitor and "
-                   "Foxglove read",
+    "diagnostics": DIAGNOSTICS_QOS_DOC,
 }
 
 ROBOT_TOPICS = (
@@ -181,7 +191,7 @@ ROBOT_TOPICS = (
               "data = one value per action joint, the layout's order: N m or N (effort) or the env's action "
               "units (normalized)", "policy node"),
     TopicSpec(DIAGNOSTICS, "diagnostic_msgs/msg/DiagnosticArray", "diagnostics", "1 Hz",
-              "one DiagnosticStatus per node: level, message, key/value counts, rates, latency", "policy node"),
+              "one DiagnosticStatus per node: level, message, key/value counts, rates, latency", "policy node, bridge"),
 )
 
 

@@ -49,6 +49,7 @@ class Publisher:
 
     def __init__(self):
         import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
         from rosgraph_msgs.msg import Clock
         from sensor_msgs.msg import JointState
         from std_msgs.msg import String
@@ -57,7 +58,7 @@ class Publisher:
         rclpy.init(context=self.ctx)
         self.node = rclpy.create_node("test_publisher", context=self.ctx, start_parameter_services=False)
         cls = {"sensor_msgs/msg/JointState": JointState, "std_msgs/msg/String": String,
-               "rosgraph_msgs/msg/Clock": Clock}
+               "rosgraph_msgs/msg/Clock": Clock, "diagnostic_msgs/msg/DiagnosticArray": DiagnosticArray}
         self.pubs = {t.name: self.node.create_publisher(cls[t.type], t.name, publisher_qos(t.qos)) for t in RECORDED}
         self.sent = dict.fromkeys(self.pubs, 0)
 

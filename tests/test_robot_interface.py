@@ -1,4 +1,4 @@
-"""The policy node's robot-mode rules without DDS (qmlp_ros.robot_interface, qmlp_ros.diagnostics):
+"""The policy node's robot-mode rules without DDS (qmlp_ros.robot_interface, sim_bridge.diagnostics):
 state assembly by stamp, rejections by kind, the age rule, the timer schedule, commands, and the
 diagnostics levels; and the parameter and topic tables the README and the node docstring show."""
 
@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from policies.layout import OdomState
-from qmlp_ros import diagnostics as D
 from qmlp_ros.robot_interface import (
     RobotControl,
     StateAssembler,
@@ -22,6 +21,7 @@ from qmlp_ros.robot_interface import (
     params_markdown_table,
     same_layout,
 )
+from sim_bridge import diagnostics as D
 from sim_bridge.layouts import layout_for
 from sim_bridge.topics import robot_markdown_table
 

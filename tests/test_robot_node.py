@@ -30,9 +30,9 @@ from rosgraph_msgs.msg import Clock
 from policies.arch import ActorSpec
 from policies.networks import make_actor
 from policies.policy_file import PolicyCard, load_policy, save_policy
-from qmlp_ros import diagnostics as D
 from qmlp_ros.swap_client import swap
 from qmlp_ros.testing import random_policy
+from sim_bridge import diagnostics as D
 from sim_bridge import topics
 from sim_bridge.core import SimCore
 from sim_bridge.envs import make_env

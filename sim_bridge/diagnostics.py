@@ -1,5 +1,6 @@
-"""The policy node's /diagnostics content, built from its counters (no ROS here; the node turns a
-`Report` into a diagnostic_msgs/DiagnosticStatus).
+"""/diagnostics content, as plain data built from a node's counters (no ROS here: the bridge and the
+policy node each turn a `Report` into a diagnostic_msgs/DiagnosticStatus with
+sim_bridge.diagnostics_msg.diagnostic_array).
 
 One status per node, once a second: `level`, `message`, and key/value strings (the node's
 state, every counter, the input and output rates over the last period, latency percentiles).
@@ -7,9 +8,9 @@ The level says what an operator should look at:
 
 | level | when (over the last period) |
 |---|---|
-| OK    | not serving (lifecycle unconfigured or inactive: no commands by design), or serving with no problem |
-| WARN  | some input was rejected or some command withheld; or serving, but no input came |
-| ERROR | inputs came, every one was rejected or withheld, and nothing was sent |
+| OK    | not serving (the policy node unconfigured or inactive, the bridge waiting, paused or done: nothing to send by design), or serving with no problem |
+| WARN  | some `problems` counter grew (input rejected, a command withheld, a late or missing action, ...); or serving, but no input came |
+| ERROR | inputs came, every one was rejected or withheld, and nothing was sent; or every output was the `fallback` (the bridge: every step the watchdog's safe action) |
 
 `STALE` is left to aggregators (a status that stopped coming).
 """
@@ -45,6 +46,25 @@ def percentiles_ms(seconds: np.ndarray) -> dict[str, float]:
     return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "max": float(ms.max())}
 
 
+class Window:
+    """The last `size` durations (s), for percentiles: a ring buffer, one array write per sample."""
+
+    def __init__(self, size: int = 4096) -> None:
+        if size <= 0:
+            raise ValueError(f"a window holds at least one sample, got size {size}")
+        self._v = np.zeros(size)
+        self.n = 0
+        """samples added so far (all time)"""
+
+    def add(self, seconds: float) -> None:
+        self._v[self.n % self._v.size] = seconds
+        self.n += 1
+
+    def percentiles(self) -> dict[str, float]:
+        """percentiles_ms of the samples held; {} before the first."""
+        return percentiles_ms(self._v[: min(self.n, self._v.size)])
+
+
 def _fmt(v: object) -> str:
     if isinstance(v, float):
         return f"{v:.6g}"
@@ -55,14 +75,20 @@ class Reporter:
     """Builds a node's Report each period from its cumulative counters.
 
     `inputs` and `outputs` name the counters whose rates are reported (e.g. observations and
-    actions; states and commands); `problems` the counters whose growth is a WARN (or an
-    ERROR when nothing went out).
+    actions; states and commands; the bridge's actions and steps); `problems` the counters whose
+    growth is a WARN (or an ERROR when nothing went out); `fallback` a problem counter that is an
+    ERROR when it grew as much as `outputs` (every output was the fallback: the bridge's watchdog);
+    `idle` what the message says while not serving.
     """
 
-    def __init__(self, name: str, inputs: str, outputs: str, problems: Sequence[str], hardware_id: str = "") -> None:
+    def __init__(self, name: str, inputs: str, outputs: str, problems: Sequence[str], hardware_id: str = "",
+                 idle: str = "no commands", fallback: str | None = None) -> None:
+        if fallback is not None and fallback not in problems:
+            raise ValueError(f"fallback {fallback!r} must be one of the problems {tuple(problems)}")
         self.name, self.inputs, self.outputs = name, inputs, outputs
         self.problems = tuple(problems)
         self.hardware_id = hardware_id
+        self.idle, self.fallback = idle, fallback
         self._last: dict[str, int] = {}
         self._last_t: float | None = None
 
@@ -78,7 +104,10 @@ class Reporter:
         bad = {k: delta[k] for k in self.problems if delta.get(k, 0) > 0}
         period = "" if dt is None else f" in the last {dt:.1f} s"
         if not serving:
-            level, message = OK, f"{state}: no commands"
+            level, message = OK, f"{state}: {self.idle}"
+        elif self.fallback is not None and n_out and bad.get(self.fallback, 0) >= n_out:
+            level, message = ERROR, f"no valid {self.inputs}: {n_out} {self.outputs}{period}, all {self.fallback}; " \
+                                    + _describe(bad)
         elif bad and n_in and not n_out:
             level, message = ERROR, f"nothing sent: all {n_in} {self.inputs}{period} rejected or withheld: " \
                                     + _describe(bad)
