@@ -100,6 +100,13 @@ the services. Commands are published under a lock that deactivate takes too, so 
 follows the zero command. With use_sim_time that /clock subscription also sets the node's ROS
 clock, in place of rclpy's own time source subscription (which would run every /clock message
 through the executor's thread); the status timer runs on the steady clock: 1 Hz of wall time.
+
+Speed: /clock and /joint_states are subscribed raw (their CDR bytes) and read by sim_bridge.cdr, which
+reads only the stamp, positions and velocities and decodes the joint names only when their bytes
+change; rclpy's own conversion of every field and name into Python objects was most of the node's
+cost per state (figures: benchmarks/README.md). Bytes sim_bridge.cdr does not read (another
+encoding) go through rclpy's deserialize_message: the same content either way. `latency_ms` starts
+when the state's bytes are taken, so it includes reading them.
 """
 
 from __future__ import annotations
@@ -119,6 +126,7 @@ from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rclpy.subscription import Subscription
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -126,7 +134,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 
 from policies.history import reset_policy
 from policies.layout import LayoutError, ObservationLayout, OdomState
-from sim_bridge import topics
+from sim_bridge import cdr, topics
 from sim_bridge.diagnostics import Reporter, Window
 from sim_bridge.layouts import policy_layout
 from sim_bridge.ros_process import Pump
@@ -212,13 +220,17 @@ class RobotPolicyNode(LifecycleNode):
         self.active_pub = self.create_publisher(String, topics.ACTIVE_POLICY, topics.qos("latched"))
         self.status_pub = self.create_publisher(String, topics.POLICY_STATUS, topics.qos("latched"))
         self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.robot_qos("diagnostics"))
+        # /clock and /joint_states are taken raw (their CDR bytes) and read by sim_bridge.cdr: rclpy's conversion
+        # of each into Python objects was most of the node's own cost per state (module docstring, "Speed")
         subs = []
         if self.sim_time:  # the control thread's clock (best effort, as rclpy's own time source reads it)
             subs.append(self.create_subscription(Clock, topics.CLOCK, self.on_clock,
                                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT),
-                                                 callback_group=self._control_group))
+                                                 callback_group=self._control_group, raw=True))
         subs.append(self.create_subscription(JointState, get("joint_states_topic").value, self.on_joint_states,
-                                             self._state_qos, callback_group=self._control_group))
+                                             self._state_qos, callback_group=self._control_group, raw=True))
+        self._js_reader = cdr.JointStateReader()
+        self._clock_msg = Clock()  # what rclpy's time source takes, refilled from each raw /clock
         self._subs = subs
         self._subs_changed = threading.Event()
         self._odom_topic = get("odom_topic").value
@@ -358,19 +370,31 @@ class RobotPolicyNode(LifecycleNode):
             self.destroy_subscription(ts._clock_sub)
             ts._clock_sub = None
 
-    def on_clock(self, msg: Clock) -> None:
-        self._sim_now_ns = topics.stamp_to_ns(msg.clock)
+    def on_clock(self, raw: bytes) -> None:
+        """A /clock message's bytes (raw subscription): the node's sim time, and in timer mode maybe a tick."""
+        ns = cdr.clock_ns(raw)
+        msg = self._clock_msg
+        if ns is None:  # not little-endian plain CDR: rclpy reads it
+            msg = deserialize_message(raw, Clock)
+            ns = topics.stamp_to_ns(msg.clock)
+        else:
+            msg.clock.sec, msg.clock.nanosec = divmod(ns, 1_000_000_000)
+        self._sim_now_ns = ns
         self._time_source.clock_callback(msg)  # the node's ROS clock (use_sim_time), as rclpy's own callback sets it
-        self._maybe_tick(self._sim_now_ns)
+        self._maybe_tick(ns)
 
-    def on_joint_states(self, msg: JointState) -> None:
+    def on_joint_states(self, raw: bytes) -> None:
+        """A /joint_states message's bytes (raw subscription), read by sim_bridge.cdr (or rclpy, as a fallback)."""
         t = time.perf_counter()
         ctl = self.control
         if ctl is None:
             self.counts["ignored_unconfigured"] += 1
             return
-        self._handle(ctl.joint_states(topics.stamp_to_ns(msg.header.stamp), msg.name, msg.position, msg.velocity,
-                                      self._now_ns(), t), None)
+        js = self._js_reader.read(raw)
+        if js is None:
+            msg = deserialize_message(raw, JointState)
+            js = cdr.JointStateContent(topics.stamp_to_ns(msg.header.stamp), msg.name, msg.position, msg.velocity)
+        self._handle(ctl.joint_states(js.stamp_ns, js.name, js.position, js.velocity, self._now_ns(), t), None)
 
     def on_odom(self, msg: Odometry) -> None:
         t = time.perf_counter()

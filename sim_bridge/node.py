@@ -150,6 +150,7 @@ parameter at start.
 
 from __future__ import annotations
 
+import array
 import contextlib
 import json
 import math
@@ -163,11 +164,13 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
+from . import cdr
 from . import topics as T
 from .core import SimCore, episode_seed
 from .diagnostics import Reporter, Window
@@ -212,6 +215,11 @@ class BridgeError(ValueError):
 
 def _stamp(msg_stamp, ns: int) -> None:
     msg_stamp.sec, msg_stamp.nanosec = divmod(ns, 1_000_000_000)
+
+
+def _doubles(values) -> array.array:
+    """A float64[] field's value: the same numbers as an array.array, which the message setters take as is."""
+    return array.array("d", np.asarray(values, dtype=np.float64).tobytes())
 
 
 class BridgeNode(Node):
@@ -284,9 +292,10 @@ class BridgeNode(Node):
         self.pub_perturb = self.create_publisher(String, T.PERTURBATIONS, T.qos("latched"))
         self.pub_status = self.create_publisher(String, T.BRIDGE_STATUS, T.qos("latched"))
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS, T.qos("diagnostics"))
-        if self.robot:  # forward_command_controller's QoS (the policy node's command writer)
+        if self.robot:  # forward_command_controller's QoS (the policy node's command writer); taken raw and read by
+            # sim_bridge.cdr (rclpy's conversion of a Float64MultiArray with its layout into Python objects costs more)
             self.sub_action = self.create_subscription(Float64MultiArray, T.EFFORT_COMMANDS, self._on_command,
-                                                       T.robot_qos("command"))
+                                                       T.robot_qos("command"), raw=True)
             self._policy_state = ""  # the robot policy node's lifecycle state, from /qmlp/policy_status
             self.sub_policy_status = self.create_subscription(String, T.POLICY_STATUS, self._on_policy_status,
                                                               T.qos("latched"))
@@ -397,9 +406,15 @@ class BridgeNode(Node):
             raise BridgeError(f"interface robot: {e}") from None
 
     # --- callbacks: actions and services -----------------------------------------------------
-    def _on_command(self, msg: Float64MultiArray) -> None:
-        label = msg.layout.dim[0].label if msg.layout.dim else ""
-        r = self.stepper.on_command(label, msg.data, time.monotonic())
+    def _on_command(self, raw: bytes) -> None:
+        """A command's bytes (raw subscription): its label and data, by sim_bridge.cdr (or rclpy, as a fallback)."""
+        now = time.monotonic()
+        got = cdr.command(raw)
+        if got is None:
+            msg = deserialize_message(raw, Float64MultiArray)
+            got = (msg.layout.dim[0].label if msg.layout.dim else "", msg.data)
+        label, data = got
+        r = self.stepper.on_command(label, data, now)
         if r.verdict is Verdict.TAKEN:
             self._answered(r.stamp_ns)
         if r.verdict is Verdict.UNSTAMPED:
@@ -601,7 +616,7 @@ class BridgeNode(Node):
         m.position = [r.reward, float(r.terminated), float(r.truncated), float(self.episode),
                       float(self.core.episode_length), applied_ns / 1e9 if applied_ns != NO_STAMP else math.nan,
                       float(applied_flags)]
-        m.effort = r.applied_action
+        m.effort = _doubles(r.applied_action)
         self.pub_step.publish(m)
         if self.robot:
             self._publish_sim_state(ns)
@@ -614,11 +629,9 @@ class BridgeNode(Node):
     def _publish_robot_state(self, ns: int, terminal: bool = False) -> None:
         """Interface robot: /clock first (a sim-time policy node judges the state's age by it), then the
         state (/odom, /joint_states) with the same stamp, unless it is dropped."""
-        _stamp(self.msg_clock.clock, ns)
-        self.pub_clock.publish(self.msg_clock)
-        if not self.stepper.observe(ns, terminal):
-            return  # dropped: neither message goes out
-        if self.odometry is not None and self.pub_odom is not None:
+        # the messages are filled first, so that /clock and the state go out back to back (a policy node woken
+        # by /clock then finds the state already there more often: one wake-up per step instead of two)
+        if self.odometry is not None:
             m = self.msg_odom
             _stamp(m.header.stamp, ns)
             o = self.odometry.read()
@@ -628,12 +641,22 @@ class BridgeNode(Node):
             v, w = m.twist.twist.linear, m.twist.twist.angular
             v.x, v.y, v.z = o.linear
             w.x, w.y, w.z = o.angular
-            self.pub_odom.publish(m)
+        self._fill_joints(ns)
+        _stamp(self.msg_clock.clock, ns)
+        self.pub_clock.publish(self.msg_clock)
+        if not self.stepper.observe(ns, terminal):
+            return  # dropped: neither message goes out
+        if self.pub_odom is not None:
+            self.pub_odom.publish(self.msg_odom)
+        self.pub_joints.publish(self.msg_joints)
+        self._sent = (ns, time.perf_counter())
+
+    def _fill_joints(self, ns: int) -> None:
+        """/joint_states of the current MuJoCo state, stamped `ns` (as array.array: the message's setters copy
+        one without a Python loop over its elements, which they run for a numpy array)."""
         j = self.msg_joints
         _stamp(j.header.stamp, ns)
-        j.position, j.velocity, j.effort = self.joints.read()
-        self.pub_joints.publish(j)
-        self._sent = (ns, time.perf_counter())
+        j.position, j.velocity, j.effort = (_doubles(a) for a in self.joints.read())
 
     def _publish_observation(self, obs: np.ndarray, ns: int, terminal: bool = False) -> None:
         if not self.stepper.observe(ns, terminal):
@@ -643,15 +666,13 @@ class BridgeNode(Node):
         _stamp(m.header.stamp, ns)
         m.header.frame_id = T.EPISODE_START if self._episode_start else ""  # a history policy starts again here
         self._episode_start = False
-        m.position = obs
+        m.position = _doubles(obs)
         self.pub_obs.publish(m)
         self._sent = (ns, time.perf_counter())
 
     def _publish_joints_and_clock(self, ns: int) -> None:
-        m = self.msg_joints
-        _stamp(m.header.stamp, ns)
-        m.position, m.velocity, m.effort = self.joints.read()
-        self.pub_joints.publish(m)
+        self._fill_joints(ns)
+        self.pub_joints.publish(self.msg_joints)
         _stamp(self.msg_clock.clock, ns)
         self.pub_clock.publish(self.msg_clock)
         self._publish_sim_state(ns)
@@ -660,7 +681,7 @@ class BridgeNode(Node):
         if self.state_reader is not None:
             m = self.msg_state
             _stamp(m.header.stamp, ns)
-            m.position = self.state_reader.read()
+            m.position = _doubles(self.state_reader.read())
             self.pub_state.publish(m)
 
     # --- episodes --------------------------------------------------------------------------------

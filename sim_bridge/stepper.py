@@ -330,7 +330,7 @@ class Stepper:
             self.latest, self.latest_new = (a, stamp_ns, clipped), True
         return ActionResult(Verdict.TAKEN, clipped, stamp_ns=stamp_ns)
 
-    def command_action(self, data: Sequence[float]) -> np.ndarray:
+    def command_action(self, data: Sequence[float] | np.ndarray) -> np.ndarray:
         """The action a robot-interface command's data stand for: effort / gear (effort), or the data
         (normalized, or a wrong length, which the action rule then rejects)."""
         a = np.asarray(data, dtype=np.float64)
@@ -338,7 +338,7 @@ class Stepper:
             return a / self.gears
         return a
 
-    def on_command(self, label: str | None, data: Sequence[float], now: float) -> ActionResult:
+    def on_command(self, label: str | None, data: Sequence[float] | np.ndarray, now: float) -> ActionResult:
         """A robot-interface command (module docstring) arrived at `now`: its label's stamp and its data."""
         stamp = command_stamp(label)
         if stamp is None:
