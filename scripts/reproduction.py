@@ -81,9 +81,23 @@ def noise_in_words(evals) -> list[str]:
     return out
 
 
+def finished_at(run: Path) -> tuple[int, int]:
+    """(the last evaluated step in progress.csv, the config's steps) of a run directory."""
+    steps = int(json.loads((run / "config.json").read_text())["steps"])
+    with open(run / "progress.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return (int(rows[-1]["step"]) if rows else 0), steps
+
+
 def collect(src: Path) -> None:
+    """Copy the finished runs in `src` into results/runs/; an unfinished one (still training, or stopped
+    before its steps) is skipped and named: the tables cut every pair at the steps all its seeds reached."""
     RESULTS.mkdir(parents=True, exist_ok=True)
     for run in sorted(p for p in src.iterdir() if (p / "config.json").is_file()):
+        at, steps = finished_at(run) if (run / "progress.csv").is_file() else (0, 1)
+        if at < steps:
+            print(f"skipped {run.name}: unfinished (step {at:,} of {steps:,})")
+            continue
         dest = RESULTS / run.name
         dest.mkdir(exist_ok=True)
         for name in ("config.json", "progress.csv", "best.safetensors"):
