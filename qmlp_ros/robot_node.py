@@ -223,10 +223,12 @@ class RobotPolicyNode(LifecycleNode):
         # /clock and /joint_states are taken raw (their CDR bytes) and read by sim_bridge.cdr: rclpy's conversion
         # of each into Python objects was most of the node's own cost per state (module docstring, "Speed")
         subs = []
+        self._clock_sub: Subscription | None = None
         if self.sim_time:  # the control thread's clock (best effort, as rclpy's own time source reads it)
-            subs.append(self.create_subscription(Clock, topics.CLOCK, self.on_clock,
-                                                 QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT),
-                                                 callback_group=self._control_group, raw=True))
+            self._clock_sub = self.create_subscription(
+                Clock, topics.CLOCK, self.on_clock, QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT),
+                callback_group=self._control_group, raw=True)
+            subs.append(self._clock_sub)
         subs.append(self.create_subscription(JointState, get("joint_states_topic").value, self.on_joint_states,
                                              self._state_qos, callback_group=self._control_group, raw=True))
         self._js_reader = cdr.JointStateReader()
@@ -470,11 +472,11 @@ class RobotPolicyNode(LifecycleNode):
 
     def run_control(self) -> None:
         """The control thread: take states (and /clock) until SIGINT/SIGTERM or the context shuts down."""
-        pump = Pump(self, self._subs)
+        pump = self._pump()
         while self.context.ok() and not self.stop_requested:
             if self._subs_changed.is_set():  # configure subscribed to /odom
                 self._subs_changed.clear()
-                pump = Pump(self, self._subs)
+                pump = self._pump()
             timeout = CONTROL_WAIT_S
             ctl = self.control
             wall_timer = ctl is not None and ctl.schedule is not None and not self.sim_time and self._serving
@@ -489,6 +491,14 @@ class RobotPolicyNode(LifecycleNode):
                 break
             if wall_timer:
                 self._maybe_tick(time.monotonic_ns())
+
+    def _pump(self) -> Pump:
+        """The control thread's wait: on_state mode wakes for states only and takes the /clock messages that came
+        before each (in lockstep one wake-up per step instead of two: the bridge publishes /clock right before the
+        state); timer mode with use_sim_time wakes for /clock too, which drives its ticks."""
+        if self._clock_sub is not None and self.control_mode == "on_state":
+            return Pump(self, self._subs, wake_on=[s for s in self._subs if s is not self._clock_sub])
+        return Pump(self, self._subs)
 
     # --- parameters (executor's thread) -----------------------------------------------------------
     def on_set_parameters(self, params) -> SetParametersResult:

@@ -193,15 +193,19 @@ class Pump:
     takes it. Uses `_rclpy.WaitSet` (private: see the module docstring).
     """
 
-    def __init__(self, node: Any, subscriptions: Iterable[Any]) -> None:
+    def __init__(self, node: Any, subscriptions: Iterable[Any], wake_on: Iterable[Any] | None = None) -> None:
+        """`wake_on`: the subscriptions whose messages end a wait (default all); after a wait, every
+        subscription's ready messages are taken, in the order given (the robot policy node takes /clock
+        before the state it came with, but is not woken for /clock alone)."""
         self.subs = list(subscriptions)
-        self._ws = _rclpy.WaitSet(len(self.subs), 0, 0, 0, 0, 0, node.context.handle)
+        self.wake_on = self.subs if wake_on is None else list(wake_on)
+        self._ws = _rclpy.WaitSet(len(self.wake_on), 0, 0, 0, 0, 0, node.context.handle)
 
     def wait(self, timeout_s: float) -> None:
-        """Block until a subscription has a message or `timeout_s` has passed; takes nothing."""
+        """Block until a `wake_on` subscription has a message or `timeout_s` has passed; takes nothing."""
         ws = self._ws
         ws.clear_entities()
-        for s in self.subs:
+        for s in self.wake_on:
             ws.add_subscription(s.handle)
         ws.wait(max(0, int(timeout_s * 1e9)))
 
