@@ -101,22 +101,47 @@ def in_process(policy: Path, steps: int) -> dict:
 
 
 # --- through ROS -----------------------------------------------------------------------------
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a live process so far (/proc/PID/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def ros_run(policy: Path, tmp: Path, name: str, episodes: int, record: bool, mode: str = "lockstep",
             rate_factor: float = 1.0, max_steps: int = 1000, interface: str = "qmlp") -> dict:
+    """One `qmlp sim` run. With 3 or more episodes, also each part's CPU time and the wall time per step between
+    the end of the first episode and the end of the last but one (`cpu_ms_per_step`, `wall_ms_per_step`): the
+    loop's steady state, without start-up and exit; CPU per step is the steadier figure on a loaded machine."""
     from qmlp_ros.bag.analysis import analyze
-    from qmlp_ros.launcher import SimConfig, bridge_config, run_sim
+    from qmlp_ros.launcher import SimConfig, SimRun, bridge_config
     from sim_bridge import topics as T
 
     bag = tmp / name if record else None
-    res = run_sim(SimConfig(env=ENV, policy=str(policy),
-                            bridge=bridge_config(episodes=episodes, mode=mode, rate_factor=rate_factor,
-                                                 interface=interface),
-                            bag=str(bag) if bag else None, max_episode_steps=max_steps, timeout=600,
-                            log_dir=str(tmp / f"{name}-logs")))
+    cfg = SimConfig(env=ENV, policy=str(policy),
+                    bridge=bridge_config(episodes=episodes, mode=mode, rate_factor=rate_factor, interface=interface),
+                    bag=str(bag) if bag else None, max_episode_steps=max_steps, timeout=600,
+                    log_dir=str(tmp / f"{name}-logs"))
+    window: dict = {}
+    with SimRun(cfg) as run:
+        if episodes >= 3:  # read while every part is alive: the last episode's end is not waited for
+            try:
+                marks = []
+                for k in (1, episodes - 1):
+                    run.wait_for(lambda ends, k=k: len(ends) >= k, 600)
+                    marks.append((time.monotonic(), {n: cpu_s(pid) for n, pid in run.pids.items()}))
+                (t0, c0), (t1, c1) = marks
+                steps = sum(e["length"] for e in run.episode_ends[1:episodes - 1])
+                window = {"steps": steps, "wall_ms_per_step": (t1 - t0) / steps * 1e3,
+                          "cpu_ms_per_step": {n: (c1[n] - c0[n]) / steps * 1e3 for n in c0}}
+            except (TimeoutError, OSError):  # a part died or the run ended early: the result says why
+                window = {}
+        res = run.wait()
     out = {"ok": res.ok, "failures": res.failures, "steps_per_s_bridge": res.steps_per_s,
            "policy_latency_ms": res.policy_status.get("latency_ms"),
            "bridge": {k: res.bridge_status.get(k) for k in ("steps", "watchdog", "late", "missing", "stale",
                                                             "overruns", "elapsed_s")}}
+    if window:
+        out["steady"] = window
     if "period_error_ms" in res.bridge_status:
         out["bridge_period_error_ms"] = res.bridge_status["period_error_ms"]
     if not bag:
@@ -392,6 +417,15 @@ def render(r: dict) -> str:
         sps = f"{x['steps_per_s_bridge']:,.0f}" if x.get("steps_per_s_bridge") else "-"
         L.append(f"{name:<14} {sps:>9} {bag_sps:>9}   {fmt_lat(x['policy_latency_ms']):<34} "
                  f"{fmt_lat(x.get('bag_latency_ms')):<34}")
+    steady = [(n, r[n]["steady"]) for n in ("ros_record", "ros_bare", "robot_record") if r.get(n, {}).get("steady")]
+    if steady:
+        L.append("")
+        L.append(f"steady state (episode 2 to the last but one), ms per step: {'wall':>6}  CPU: "
+                 + "  ".join(f"{p:>11}" for p in ("bridge", "policy_node", "recorder")))
+        for n, w in steady:
+            c = w["cpu_ms_per_step"]
+            L.append(f"  {n:<14} {w['steps']:>6} steps {'':>16}{w['wall_ms_per_step']:6.3f}       "
+                     + "  ".join(f"{c[p]:11.3f}" if p in c else f"{'-':>11}" for p in ("bridge", "policy_node", "recorder")))
     for name in ("ros_record", "realtime_10x", "robot_record"):
         x = r.get(name)
         if x and "messages" in x:
