@@ -29,8 +29,9 @@ PRESET_FLAGS = ("env", "algo", "actor", "steps", "seed")
 
 
 def perturbation_flags(cfg: dict) -> str:
-    """The `qmlp train` flags of a config's obs_history and perturbations ('' for a nominal run)."""
+    """The `qmlp train` flags of a config's obs_history, privileged critic and perturbations ('' for a nominal run)."""
     out = [f"--obs-history {cfg['obs_history']}"] if cfg.get("obs_history", 1) != 1 else []
+    out += ["--privileged-critic"] if cfg.get("privileged_critic") else []
     for k, v in (cfg.get("perturbations") or {}).items():
         out.append(f"--{k.replace('_', '-')} " + (" ".join(f"{x:g}" for x in v) if isinstance(v, list) else f"{v:g}"))
     return " ".join(out)
