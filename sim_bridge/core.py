@@ -111,6 +111,7 @@ class SimCore:
         self.info = info_of(self.env, env_id)
         self.low = np.asarray(self.info.action_low, np.float64)
         self.high = np.asarray(self.info.action_high, np.float64)
+        self._finite_bounds = bool(np.isfinite(self.low).all() and np.isfinite(self.high).all())
         self.action_noise = ActionNoise(action_noise, self.low, self.high, seed)
         self.obs_noise = ObservationNoise(obs_noise, seed)
         self.counters = Counters()
@@ -224,6 +225,10 @@ class SimCore:
         if a.shape[0] != self.info.act_dim:
             self.counters.rejected += 1
             raise ActionRejected(f"action has {a.shape[0]} values, {self.env_id} expects {self.info.act_dim}")
+        # the common case first, in two comparisons (NaN compares False, and +-Inf lies outside finite bounds,
+        # so either goes on to the checks below): an evaluation step costs ~7 us less
+        if self._finite_bounds and (a >= self.low).all() and (a <= self.high).all():
+            return a, False
         if not np.all(np.isfinite(a)):
             self.counters.rejected += 1
             raise ActionRejected(f"action holds NaN or Inf at index {int(np.flatnonzero(~np.isfinite(a))[0])}")

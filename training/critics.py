@@ -18,7 +18,7 @@ import math
 import torch
 from torch import Tensor
 
-from .optim import FlatParams
+from .optim import FlatParams, Scratch, relu_backward_, scratch
 
 
 def critic_init(obs_dim: int, act_dim: int, hidden: int, init: str) -> list[tuple[Tensor, Tensor]]:
@@ -73,46 +73,60 @@ class StackedCritics:
 
     # --- forward / backward -------------------------------------------------------------
     @staticmethod
-    def forward(p: dict[str, Tensor], x: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor]]:
+    def forward(p: dict[str, Tensor], x: Tensor, bufs: Scratch | None = None
+                ) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor]]:
         """Q (m, B, 1) of the m critics whose parameters are `p` (views, m <= n), inputs x (m, B, in).
 
-        Returns Q and the activations the backward needs.
+        Returns Q and the activations the backward needs. With `bufs` (one per call site of an
+        update) every result is written into tensors kept there, which the next call with the
+        same `bufs` overwrites: the same kernels and values, without allocating them each update.
         """
-        h1 = torch.bmm(x, p["W0"]).add_(p["b0"]).relu_()
-        h2 = torch.bmm(h1, p["W1"]).add_(p["b1"]).relu_()
+        m, B, h = x.shape[0], x.shape[1], p["W0"].shape[2]
+        h1 = torch.bmm(x, p["W0"], out=scratch(bufs, "h1", (m, B, h))).add_(p["b0"]).relu_()
+        h2 = torch.bmm(h1, p["W1"], out=scratch(bufs, "h2", (m, B, h))).add_(p["b1"]).relu_()
         # the output layer (h -> 1) as multiply-and-sum: a matmul with one output column is the slow case
-        q = torch.mul(h2, p["W2"].transpose(1, 2)).sum(-1, keepdim=True).add_(p["b2"])
+        h2w = torch.mul(h2, p["W2"].transpose(1, 2), out=scratch(bufs, "h2w", (m, B, h)))
+        q = torch.sum(h2w, -1, keepdim=True, out=scratch(bufs, "q", (m, B, 1))).add_(p["b2"])
         return q, (x, h1, h2)
 
     @staticmethod
     def backward(p: dict[str, Tensor], saved: tuple[Tensor, Tensor, Tensor], dq: Tensor,
-                 g: dict[str, Tensor] | None, need_input_grad: bool = False) -> Tensor | None:
+                 g: dict[str, Tensor] | None, need_input_grad: bool = False,
+                 bufs: Scratch | None = None) -> Tensor | None:
         """Backpropagate dL/dQ (m, B, 1): weight gradients written into `g` (if given), dL/dx returned if asked.
 
-        ReLU's derivative is taken as autograd takes it: 1 where the output is > 0, else 0.
+        ReLU's derivative is taken as autograd takes it: 1 where the output is > 0, else 0
+        (threshold_backward, in place on the incoming gradient). `bufs` as in `forward`.
         """
         x, h1, h2 = saved
         if g is not None:
-            torch.sum(h2 * dq, 1, keepdim=True, out=g["W2"].transpose(1, 2))  # h2^T dq, one column
+            h2dq = torch.mul(h2, dq, out=scratch(bufs, "h2dq", h2.shape))
+            torch.sum(h2dq, 1, keepdim=True, out=g["W2"].transpose(1, 2))  # h2^T dq, one column
             torch.sum(dq, 1, keepdim=True, out=g["b2"])
         # dq (m, B, 1) @ W2^T (m, 1, h) is an outer product: a broadcast multiply, not a K = 1 matmul
-        d2 = torch.ops.aten.threshold_backward(torch.mul(dq, p["W2"].transpose(1, 2)), h2, 0)
+        d2 = torch.mul(dq, p["W2"].transpose(1, 2), out=scratch(bufs, "d2", h2.shape))
+        relu_backward_(d2, h2)
         if g is not None:
             torch.bmm(h1.transpose(1, 2), d2, out=g["W1"])
             torch.sum(d2, 1, keepdim=True, out=g["b1"])
-        d1 = torch.ops.aten.threshold_backward(torch.bmm(d2, p["W1"].transpose(1, 2)), h1, 0)
+        d1 = relu_backward_(torch.bmm(d2, p["W1"].transpose(1, 2), out=scratch(bufs, "d1", h1.shape)), h1)
         if g is not None:
             torch.bmm(x.transpose(1, 2), d1, out=g["W0"])
             torch.sum(d1, 1, keepdim=True, out=g["b0"])
-        return torch.bmm(d1, p["W0"].transpose(1, 2)) if need_input_grad else None
+        if not need_input_grad:
+            return None
+        return torch.bmm(d1, p["W0"].transpose(1, 2), out=scratch(bufs, "dx", x.shape))
 
 
-def critic_input(obs: Tensor, action: Tensor, per_seed: int) -> Tensor:
-    """(K, B, obs+act) inputs repeated for each of a seed's `per_seed` critics: (K * per_seed, B, in)."""
-    x = torch.cat([obs, action], dim=-1)
+def critic_input(obs: Tensor, action: Tensor, per_seed: int, bufs: Scratch | None = None) -> Tensor:
+    """(K, B, obs+act) inputs repeated for each of a seed's `per_seed` critics: (K * per_seed, B, in).
+
+    `bufs`: the concatenation is written into a tensor kept there (as StackedCritics.forward's)."""
+    K, B = obs.shape[0], obs.shape[1]
+    x = torch.cat([obs, action], dim=-1, out=scratch(bufs, "x", (K, B, obs.shape[2] + action.shape[2])))
     if per_seed == 1:
         return x
-    K, B, d = x.shape
+    d = x.shape[2]
     if K == 1:
         return x.expand(per_seed, B, d)  # a view: bmm reads the one copy for both critics
     return x.unsqueeze(1).expand(K, per_seed, B, d).reshape(K * per_seed, B, d)

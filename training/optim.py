@@ -86,6 +86,28 @@ class Adam:
         self.exp_avg_sq.copy_(d["exp_avg_sq"])
 
 
+Scratch = dict[str, Tensor]
+"""Tensors an update writes its intermediate results into (out=), kept from one update to the next."""
+
+
+def scratch(bufs: Scratch | None, name: str, shape: tuple[int, ...]) -> Tensor | None:
+    """bufs[name] as an empty float32 tensor of `shape` (made on first use, remade if the shape changes), for an
+    op's out=; None without `bufs`, which lets the op allocate its result as usual. The same kernels run either
+    way, so the values are the same bits; what is saved is an allocation and a fresh block of memory per op."""
+    if bufs is None:
+        return None
+    t = bufs.get(name)
+    if t is None or t.shape != shape:
+        t = bufs[name] = torch.empty(shape)
+    return t
+
+
+def relu_backward_(grad: Tensor, out: Tensor) -> Tensor:
+    """grad where the ReLU's output `out` is > 0, else 0, in place in `grad` (autograd's ReLU derivative: its
+    threshold_backward, the out= overload); returns `grad`."""
+    return torch.ops.aten.threshold_backward.grad_input(grad, out, 0, grad_input=grad)
+
+
 def polyak_update(target: FlatParams, source: FlatParams, tau: float) -> None:
     """target <- (1 - tau) target + tau source, all parameters in one kernel."""
     target.data.lerp_(source.data, tau)

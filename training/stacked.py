@@ -26,7 +26,7 @@ from torch import Tensor
 from policies.arch import ActorSpec, has_linear, has_quadratic
 from policies.networks import LOG_STD_MAX, LOG_STD_MIN
 
-from .optim import Adam, FlatParams
+from .optim import Adam, FlatParams, Scratch, relu_backward_, scratch
 
 
 class StackedActor:
@@ -92,12 +92,16 @@ class StackedActor:
         return out
 
     # --- forward and backward (torch, by hand: no autograd) ----------------------------------
-    def pre_tanh(self, p: dict[str, Tensor], x: Tensor) -> tuple[Tensor, tuple]:
-        """Every head's value before tanh, heads side by side: (K, B, heads * act_dim); and what backward needs."""
-        u = torch.bmm(x, p["Win"])
-        z1 = torch.add(u[..., : self.c_a], p["b1"]).relu_()
-        z2 = torch.bmm(z1, p["W2"]).add_(p["b2"]).relu_()
-        pre = torch.bmm(z2, p["Wh"]).add_(p["bh"])
+    def pre_tanh(self, p: dict[str, Tensor], x: Tensor, bufs: Scratch | None = None) -> tuple[Tensor, tuple]:
+        """Every head's value before tanh, heads side by side: (K, B, heads * act_dim); and what backward needs.
+
+        `bufs` (one per call site of an update): results written into tensors kept there, as in
+        training.critics.StackedCritics.forward (the same kernels and values)."""
+        K, B = x.shape[0], x.shape[1]
+        u = torch.bmm(x, p["Win"], out=scratch(bufs, "u", (K, B, p["Win"].shape[2])))
+        z1 = torch.add(u[..., : self.c_a], p["b1"], out=scratch(bufs, "z1", (K, B, self.c_a))).relu_()
+        z2 = torch.bmm(z1, p["W2"], out=scratch(bufs, "z2", (K, B, self.c_a))).add_(p["b2"]).relu_()
+        pre = torch.bmm(z2, p["Wh"], out=scratch(bufs, "pre", (K, B, p["Wh"].shape[2]))).add_(p["bh"])
         q = None
         if self.quad:
             q = u[..., self.c_a : self.c_b] * u[..., self.c_b : self.c_l]
@@ -106,15 +110,18 @@ class StackedActor:
             pre.add_(u[..., self.c_l :]).add_(p["bL"])
         return pre, (x, u, z1, z2, q)
 
-    def backward(self, p: dict[str, Tensor], saved: tuple, dpre: Tensor, g: dict[str, Tensor]) -> None:
+    def backward(self, p: dict[str, Tensor], saved: tuple, dpre: Tensor, g: dict[str, Tensor],
+                 bufs: Scratch | None = None) -> None:
         """Gradients of the loss w.r.t. every parameter, given dL/dpre (K, B, heads * act), written into `g`.
 
-        ReLU's derivative as autograd takes it: 1 where the output is > 0, else 0.
+        ReLU's derivative as autograd takes it: 1 where the output is > 0, else 0. `bufs` as in `pre_tanh`.
         """
         x, u, z1, z2, q = saved
         torch.sum(dpre, 1, keepdim=True, out=g["bh"])
         torch.bmm(z2.transpose(1, 2), dpre, out=g["Wh"])
-        du = torch.empty_like(u)
+        du = scratch(bufs, "du", u.shape)
+        if du is None:
+            du = torch.empty_like(u)
         if self.quad:
             g["bw"].copy_(g["bh"])
             torch.bmm(q.transpose(1, 2), dpre, out=g["Ww"])
@@ -124,34 +131,38 @@ class StackedActor:
         if self.lin:
             g["bL"].copy_(g["bh"])
             du[..., self.c_l :].copy_(dpre)
-        dz2 = torch.ops.aten.threshold_backward(torch.bmm(dpre, p["Wh"].transpose(1, 2)), z2, 0)
+        dz2 = relu_backward_(torch.bmm(dpre, p["Wh"].transpose(1, 2), out=scratch(bufs, "dz2", z2.shape)), z2)
         torch.bmm(z1.transpose(1, 2), dz2, out=g["W2"])
         torch.sum(dz2, 1, keepdim=True, out=g["b2"])
         dz1 = du[..., : self.c_a]
-        torch.ops.aten.threshold_backward.grad_input(torch.bmm(dz2, p["W2"].transpose(1, 2)), z1, 0, grad_input=dz1)
+        torch.ops.aten.threshold_backward.grad_input(torch.bmm(dz2, p["W2"].transpose(1, 2),
+                                                               out=scratch(bufs, "dz1", z1.shape)),
+                                                     z1, 0, grad_input=dz1)
         torch.sum(dz1, 1, keepdim=True, out=g["b1"])
         torch.bmm(x.transpose(1, 2), du, out=g["Win"])
 
-    def forward(self, p: dict[str, Tensor], x: Tensor) -> Tensor:
+    def forward(self, p: dict[str, Tensor], x: Tensor, bufs: Scratch | None = None) -> Tensor:
         """The deterministic action scale * tanh(mu) + offset: (K, B, act_dim)."""
-        return torch.tanh(self.pre_tanh(p, x)[0]).mul_(self.scale).add_(self.offset)
+        return torch.tanh(self.pre_tanh(p, x, bufs)[0]).mul_(self.scale).add_(self.offset)
 
-    def forward_train(self, p: dict[str, Tensor], x: Tensor) -> tuple[Tensor, tuple]:
+    def forward_train(self, p: dict[str, Tensor], x: Tensor, bufs: Scratch | None = None) -> tuple[Tensor, tuple]:
         """TD3's deterministic action and what `backward_action` needs."""
-        pre, saved = self.pre_tanh(p, x)
+        pre, saved = self.pre_tanh(p, x, bufs)
         y = torch.tanh(pre)
         return y * self.scale + self.offset, (saved, y)
 
-    def backward_action(self, p: dict[str, Tensor], saved: tuple, da: Tensor, g: dict[str, Tensor]) -> None:
+    def backward_action(self, p: dict[str, Tensor], saved: tuple, da: Tensor, g: dict[str, Tensor],
+                        bufs: Scratch | None = None) -> None:
         """Gradients given dL/da of forward_train's action: through a = scale tanh(pre) + offset."""
         inner, y = saved
-        self.backward(p, inner, da * self.scale * (1 - y * y), g)
+        self.backward(p, inner, da * self.scale * (1 - y * y), g, bufs)
 
-    def sample(self, p: dict[str, Tensor], x: Tensor, eps: Tensor) -> tuple[Tensor, Tensor, tuple]:
+    def sample(self, p: dict[str, Tensor], x: Tensor, eps: Tensor,
+               bufs: Scratch | None = None) -> tuple[Tensor, Tensor, tuple]:
         """SAC's reparameterised sample (as Actor.sample): action (K, B, act), log_prob (K, B, 1), and what
-        `backward_sample` needs."""
+        `backward_sample` needs. `bufs` as in `pre_tanh`."""
         act = self.spec.act_dim
-        pre, inner = self.pre_tanh(p, x)
+        pre, inner = self.pre_tanh(p, x, bufs)
         mean, log_std_raw = pre[..., :act], pre[..., act:]
         log_std = log_std_raw.clamp(LOG_STD_MIN, LOG_STD_MAX)
         std = log_std.exp()
@@ -162,7 +173,7 @@ class StackedActor:
         return self.scale * y + self.offset, log_prob, (inner, pre, std, eps, y, jac)
 
     def backward_sample(self, p: dict[str, Tensor], saved: tuple, c: Tensor, da: Tensor,
-                        g: dict[str, Tensor]) -> None:
+                        g: dict[str, Tensor], bufs: Scratch | None = None) -> None:
         """Gradients of L = sum(c * log_prob) + sum(da * action) w.r.t. the parameters (c: (K, 1, 1))."""
         act = self.spec.act_dim
         inner, pre, std, eps, y, jac = saved
@@ -173,7 +184,7 @@ class StackedActor:
         ls = pre[..., act:]
         in_range = (ls >= LOG_STD_MIN) & (ls <= LOG_STD_MAX)  # clamp's derivative, as autograd's
         dpre[..., act:] = (du * eps * std - c) * in_range  # u = mean + exp(log_std) eps; -log_std in log_prob
-        self.backward(p, inner, dpre, g)
+        self.backward(p, inner, dpre, g, bufs)
 
     # --- acting: numpy on views of the same weights (no torch dispatch per env step) ---------
     def pre_tanh_np(self, x: np.ndarray) -> np.ndarray:
