@@ -93,7 +93,8 @@ equal the running one's (observation sources and clips, action joints and gears,
 
 Threads: as in qmlp mode, the control path (state subscriptions; the /clock subscription
 of sim-time mode, which also drives the timer) has the main thread, waiting on those
-subscriptions alone (sim_bridge.ros_process.Pump); lifecycle and parameter services and
+subscriptions alone (sim_bridge.ros_process.Pump; in on_state mode a wait ends only for a state,
+and the /clock messages that came before it are taken first); lifecycle and parameter services and
 the status timer run in the executor's thread. The timer is not an rclpy timer for that
 reason: an rclpy timer would share the executor's thread with swap validation (tens of ms) and
 the services. Commands are published under a lock that deactivate takes too, so no command
