@@ -171,3 +171,19 @@ def test_the_runtime_env_example_ships_this_checkout_with_pyprojects_versions():
     assert env["working_dir"] == "." and ".git" in env["excludes"]
     assert set(env["pip"]) <= specs, set(env["pip"]) - specs
     assert {"torch==2.13.0", "pyarrow>=14"} <= set(env["pip"])
+
+
+def test_the_shown_train_command_makes_the_same_config_for_every_kind_of_setting():
+    """Lists, bools, env options and perturbations in `train:` come out as the flags `qmlp train` takes
+    (not Python's repr of a dict or a list), so the command shown for a run makes that run's config."""
+    cfg = sweep_config_from_dict({"envs": ["Ant-v5"], "algos": ["td3"], "actors": ["qmlp"], "seeds": [0],
+                                  "steps": 2000, "preset": "paper", "out": "/nonexistent/sweep",
+                                  "train": {"obs_history": 3, "privileged_critic": True,
+                                            "env_kwargs": {"include_cfrc_ext_in_observation": False},
+                                            "perturbations": {"obs_latency_steps": [0, 2], "mass_scale": [0.8, 1.2]}}})
+    p = plan(cfg)[0]
+    args = train_command(cfg, p)
+    assert "--privileged-critic" in args and "--env-kwargs" in args
+    assert args[args.index("--env-kwargs") + 1] == '{"include_cfrc_ext_in_observation": false}'
+    assert args[args.index("--obs-latency-steps") + 1: args.index("--obs-latency-steps") + 3] == ["0", "2"]
+    assert resolve_config(build_parser().parse_args(args)) == p.config

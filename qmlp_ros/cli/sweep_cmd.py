@@ -77,8 +77,25 @@ def train_command(cfg: SweepConfig, p: Planned) -> list[str]:
              "--steps", str(cfg.steps), "--out", str(p.run_dir)]
     for k, v in cfg.train.items():
         if v is not None:
-            args += [f"--{k.replace('_', '-')}", str(v)]
+            args += setting_flags(k, v)
     return args
+
+
+def setting_flags(name: str, value) -> list[str]:
+    """`qmlp train`'s flags for one TrainConfig setting as a sweep's `train:` gives it: a bool as
+    --x / --no-x, a list as --x A B, env_kwargs as --env-kwargs JSON, perturbations as their own flags."""
+    import json
+
+    if name == "perturbations":
+        return [f for k, v in value.items() for f in setting_flags(k, v)]
+    flag = "--" + name.replace("_", "-")
+    if name == "env_kwargs":
+        return [flag, json.dumps(value)]
+    if isinstance(value, bool):
+        return [flag if value else "--no-" + name.replace("_", "-")]
+    if isinstance(value, list | tuple):
+        return [flag, *map(str, value)]
+    return [flag, str(value)]
 
 
 def load_runtime_env(text: str) -> dict:
