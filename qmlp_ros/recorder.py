@@ -493,7 +493,7 @@ def record(cfg: RecordConfig, ros_args: list[str] | None = None, out=print) -> B
     RecordingStopped (its reason and exit status) if it stopped by itself: a full disk, or free
     space below cfg.min_free_mb (then after the counts of the finished bag are printed).
     """
-    from sim_bridge.ros_process import run_node
+    from sim_bridge.ros_process import run_node, set_wakeup_preemption
 
     made: list[RecorderNode] = []
 
@@ -514,6 +514,9 @@ def record(cfg: RecordConfig, ros_args: list[str] | None = None, out=print) -> B
             bag.close()
             raise
         made.append(node)
+        # the recorder's timing does not matter (its queues hold seconds); woken by each message it must not
+        # preempt the loop's parts on a busy machine (the policy node's publish: ros_process.set_wakeup_preemption)
+        set_wakeup_preemption(False)
         out(f"recording {len(node.recorder.topics)} topics to {bag.dir}")
         return node
 

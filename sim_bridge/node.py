@@ -188,13 +188,15 @@ from .params import (
     effective_latency,
     problems,
 )
-from .ros_process import Pump, RosArgsError, run_node
+from .ros_process import Pump, RosArgsError, run_node, serve_ready, set_wakeup_preemption
 from .sim_state import mujoco_state_reader
 from .stepper import NO_STAMP, Decision, Kind, Stepper, Verdict
 
 NODE_NAME = "sim_bridge"
 HOUSEKEEPING_S = 0.02
 """wall seconds between services of the executor (services, parameters) inside the loop"""
+HOUSEKEEPING_BURST = 4
+"""at most this many ready executor callbacks (requests) run per housekeeping"""
 SPIN_S = 0.0015
 """realtime: the last 1.5 ms before a tick are busy-polled instead of slept (costs CPU, buys
 the schedule: sleeping wakes up to a few ms late on a busy 2-core machine)"""
@@ -387,6 +389,8 @@ class BridgeNode(Node):
         core.set_safe_action(cfg.safe_action or np.clip(np.zeros(self.limits.act_dim), core.low, core.high))
         core.set_dynamics(cfg.dynamics)
         core.perturb_seed = cfg.perturb_seed
+        if old is None or cfg.mode != old.mode:  # lockstep waits for its answer anyway; realtime must wake on time
+            set_wakeup_preemption(cfg.mode != "lockstep")
         if old is None:  # at start: the stepper is made with cfg
             return
         self.stepper.configure(cfg, time.monotonic())
@@ -487,7 +491,9 @@ class BridgeNode(Node):
         The loop is ours rather than an executor's timer: lockstep must step as soon as its
         action arrives, and realtime must tick on an absolute schedule. Actions come through
         `Pump` (a wait set on the action subscription alone); services and parameters through
-        `executor.spin_once(0)` every HOUSEKEEPING_S.
+        `serve_ready(executor, HOUSEKEEPING_BURST)` every HOUSEKEEPING_S. In lockstep its threads do not preempt
+        on wake-up (ros_process.set_wakeup_preemption: the policy node publishing the command it waits for keeps
+        its CPU until it blocks).
         """
         self.executor_ref = executor
         if self.cfg.wait_for_policy:
@@ -548,8 +554,7 @@ class BridgeNode(Node):
         if now < self._next_housekeeping:
             return
         self._next_housekeeping = now + HOUSEKEEPING_S
-        for _ in range(4):  # spin_once runs one ready callback; a few cover bursts of requests
-            self.executor_ref.spin_once(timeout_sec=0)
+        serve_ready(self.executor_ref, HOUSEKEEPING_BURST)  # one wait when nothing is ready
         if now >= self._next_status:
             self._next_status = now + STATUS_PERIOD_S
             self._publish_status()

@@ -6,6 +6,10 @@
   recorder, the test responder). See its docstring for the order of start and stop.
 - `Pump`: a wait set over a few subscriptions, the fast path of the bridge's, the policy
   node's, the recorder's and the responder's loops.
+- `serve_ready()`: the executor's ready callbacks (services, parameters) run from a loop of
+  our own without waiting, at the cost of one wait when none is ready.
+- `set_wakeup_preemption()`: whether this process's threads, woken by a message, may preempt
+  the thread running on their CPU (off for parts whose timing does not matter).
 
 Private rclpy API used here, and why (each pinned by tests/test_ros_process.py, so an rclpy
 upgrade that changes it fails there, not in a closed loop):
@@ -32,7 +36,7 @@ from collections.abc import Callable, Iterable
 from typing import Any, Literal, Protocol, TypeVar
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor, TimeoutException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerOptions
 
@@ -180,6 +184,60 @@ def run_node(make: Callable[[], N], run: Callable[[N, SingleThreadedExecutor | N
         for s, h in old.items():
             signal.signal(s, h)
     return rc
+
+
+def serve_ready(executor: SingleThreadedExecutor, limit: int) -> int:
+    """Run up to `limit` of the executor's ready callbacks (service requests, parameter sets, timers) without
+    waiting; returns how many ran. An exception of a callback propagates, as from `spin_once`.
+
+    `executor.spin_once(0)` builds and waits on a wait set of every entity of its nodes each call, so N calls
+    with nothing ready cost N waits (the bridge's `spin_once(0)` x4 every 20 ms, over 10 services and 22 QoS
+    event handlers, was 7-8 % of its CPU in a lockstep run); here one wait finds every ready callback, and
+    the next is asked for only after one ran. `wait_for_ready_callbacks` is the public API a custom executor
+    loop is meant to use (rclpy's docs of `spin_once`)."""
+    ran = 0
+    while ran < limit:
+        try:
+            handler = executor.wait_for_ready_callbacks(timeout_sec=0)[0]
+        except (TimeoutException, ShutdownException):
+            break
+        handler()
+        ran += 1
+        exc = handler.exception()
+        if exc is not None:
+            raise exc
+    return ran
+
+
+def set_wakeup_preemption(preempt: bool) -> bool:
+    """Every thread of this process under Linux's SCHED_OTHER (`preempt`, the default) or SCHED_BATCH; returns
+    whether it could be applied (False off Linux, or where the kernel refuses; the process runs on as it was).
+
+    A SCHED_BATCH thread that a message wakes does not preempt the thread running on its CPU: it runs at the
+    next scheduling point (that thread blocks, or its time slice ends). Its share of the CPU (nice) is the same.
+    For the parts of the loop whose timing does not matter this keeps them from cutting into the policy node:
+    on a 2-core machine the policy node's publish of a command wakes the bridge's and the recorder's DDS and
+    loop threads, and one of them preempting the publishing thread was what made its p99 state-to-command
+    latency (benchmarks/README.md, issue 13's tail latency). The recorder runs so always; the bridge in
+    lockstep (it waits for that command, so running a moment later loses nothing), not in realtime (its ticks
+    must wake on time). Threads started later inherit the policy of the thread that starts them."""
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    policy = os.SCHED_OTHER if preempt else os.SCHED_BATCH
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    ok = False
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, policy, os.sched_param(0))
+            ok = True
+        except ProcessLookupError:  # the thread ended meanwhile
+            continue
+        except OSError:  # not allowed here (e.g. a real-time policy set from outside): leave it
+            return False
+    return ok
 
 
 # --- the fast path: a wait set over a few subscriptions --------------------------------------

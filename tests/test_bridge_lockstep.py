@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -306,3 +308,51 @@ def test_garbage_actions_never_crash_the_bridge(procs, client):
     applied = np.array(me.applied)
     assert len(applied) == 200 and np.all(np.isfinite(applied)) and np.all(np.abs(applied) <= 1.0)
     assert st["rejected"] + st["stale"] + st["clipped"] > 200 and st["steps"] == 200, st
+
+
+# --- services while stepping; the bridge's scheduling ---------------------------------------------
+@pytest.mark.timeout(90)
+def test_services_answer_within_bounds_during_a_lockstep_run_and_threads_follow_the_mode(procs, client):
+    """The bridge serves its executor between steps (ros_process.serve_ready every HOUSEKEEPING_S): requests
+    made while a responder process keeps it stepping at full speed are answered promptly, and the loop goes on.
+    In lockstep every bridge thread is SCHED_BATCH (no preemption on wake-up), in realtime SCHED_OTHER again."""
+    bridge = procs.start(bridge_cmd(1000, seed=0), "bridge")
+    procs.start(responder_cmd("--env", ENV, "--policy", "zeros"), "responder")
+    me = client(lambda ns, obs: None)  # never connects: it only watches /qmlp/step and calls services
+    params = AsyncParameterClient(me, "sim_bridge")
+    assert params.wait_for_services(20)
+    wait_for(lambda: me.executor_.spin_once(0.05) or len(me.steps) > 200, 40, what="the loop to step")
+
+    def tids():
+        return [int(t) for t in os.listdir(f"/proc/{bridge.pid}/task")]
+
+    if hasattr(os, "sched_getscheduler"):
+        assert {os.sched_getscheduler(t) for t in tids()} == {os.SCHED_BATCH}
+    took, steps0 = [], len(me.steps)
+    for _ in range(20):
+        t0 = time.perf_counter()
+        fut = params.get_parameters(["seed"])
+        me.executor_.spin_until_future_complete(fut, timeout_sec=5)
+        assert fut.done(), "no answer from the parameter service in 5 s"
+        took.append(time.perf_counter() - t0)
+        assert fut.result().values[0].integer_value == 0
+        t_end = time.monotonic() + 0.02
+        while time.monotonic() < t_end:
+            me.executor_.spin_once(0.01)
+    r = call(me, SetBool, T.SRV_PAUSE, SetBool.Request(data=False))  # a service of the bridge's own: answered too
+    assert r.success
+    stepped = len(me.steps) - steps0
+    took_ms = np.array(took) * 1e3
+    # HOUSEKEEPING_S (20 ms) between polls plus two DDS hops: a few ms to ~25 ms; the bounds leave a loaded
+    # machine room. The old spin_once x4 answered alike; the bound catches a poll that stopped or slowed down.
+    assert np.median(took_ms) < 100, took_ms
+    assert took_ms.max() < 1000, took_ms
+    assert stepped > 100, f"the loop stepped only {stepped} times during the calls"
+    # realtime: threads preempt again (the ticks must wake on time)
+    fut = params.set_parameters([Parameter("mode", value="realtime")])
+    me.executor_.spin_until_future_complete(fut, timeout_sec=5)
+    assert fut.result().results[0].successful
+    if hasattr(os, "sched_getscheduler"):
+        wait_for(lambda: {os.sched_getscheduler(t) for t in tids()} == {os.SCHED_OTHER}, 5,
+                 what="the bridge's threads back under SCHED_OTHER")
+    assert bridge.alive(), bridge.output()[-2000:]

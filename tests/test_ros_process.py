@@ -16,12 +16,13 @@ from pathlib import Path
 import pytest
 import rclpy
 from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import String
 
-from sim_bridge.ros_process import PARENT_PID_VAR, ROS_ARG_ERRORS, Pump, child_env
+from sim_bridge.ros_process import PARENT_PID_VAR, ROS_ARG_ERRORS, Pump, child_env, serve_ready
 
 NODE_SCRIPT = '''
 import sys, time
@@ -118,6 +119,59 @@ def test_pump_waits_takes_and_calls_back(node):
     assert {"source_timestamp", "received_timestamp", "publication_sequence_number"} <= set(info)
     assert raw.handle.take_message(String, True) is not None  # "two"
     assert raw.handle.take_message(String, True) is None  # nothing left: None, not an exception
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(30)
+def test_serve_ready_runs_what_is_ready_up_to_the_limit_without_waiting(node):
+    ex = SingleThreadedExecutor(context=node.context)
+    ex.add_node(node)
+    ran = []
+    guards = [node.create_guard_condition(lambda i=i: ran.append(i)) for i in range(3)]
+    try:
+        t0 = time.monotonic()
+        assert serve_ready(ex, 4) == 0  # nothing ready: one wait of 0 s
+        assert time.monotonic() - t0 < 0.5
+        for g in guards:
+            g.trigger()
+        assert serve_ready(ex, 2) == 2 and len(ran) == 2  # the limit holds
+        assert serve_ready(ex, 4) == 1 and sorted(ran) == [0, 1, 2]  # the rest, then nothing
+        assert serve_ready(ex, 4) == 0
+
+        def boom():
+            raise RuntimeError("boom")
+
+        node.create_guard_condition(boom).trigger()
+        with pytest.raises(RuntimeError, match="boom"):  # as from spin_once
+            serve_ready(ex, 4)
+    finally:
+        ex.shutdown(timeout_sec=0)
+
+
+WAKEUP_SCRIPT = """
+import os, threading, time
+from sim_bridge.ros_process import set_wakeup_preemption
+stop = threading.Event()
+def policies():
+    return {os.sched_getscheduler(int(t)) for t in os.listdir("/proc/self/task")}
+early = threading.Thread(target=stop.wait); early.start()
+assert policies() == {os.SCHED_OTHER}
+assert set_wakeup_preemption(False)
+late = threading.Thread(target=stop.wait); late.start()  # started after: inherits
+assert policies() == {os.SCHED_BATCH}, policies()
+assert set_wakeup_preemption(True)
+assert policies() == {os.SCHED_OTHER}, policies()
+stop.set(); early.join(); late.join()
+print("ok")
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux scheduling policies")
+def test_set_wakeup_preemption_moves_every_thread_and_back():
+    # in a child: this process's threads keep their policy
+    r = subprocess.run([sys.executable, "-c", WAKEUP_SCRIPT], capture_output=True, text=True, timeout=60,
+                       cwd=Path(__file__).resolve().parent.parent)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
 
 
 # --- run_node: a real process ---------------------------------------------------------------
