@@ -86,19 +86,24 @@ class Adam:
         self.exp_avg_sq.copy_(d["exp_avg_sq"])
 
 
-Scratch = dict[str, Tensor]
-"""Tensors an update writes its intermediate results into (out=), kept from one update to the next."""
+Scratch = dict[tuple[str, tuple[int, ...]], Tensor]
+"""Tensors an update writes its intermediate results into (out=), kept from one update to the next, by name and shape."""
 
 
 def scratch(bufs: Scratch | None, name: str, shape: tuple[int, ...]) -> Tensor | None:
-    """bufs[name] as an empty float32 tensor of `shape` (made on first use, remade if the shape changes), for an
-    op's out=; None without `bufs`, which lets the op allocate its result as usual. The same kernels run either
-    way, so the values are the same bits; what is saved is an allocation and a fresh block of memory per op."""
+    """The empty float32 tensor (name, shape) of `bufs` (made on first use), for an op's out=; None without `bufs`,
+    which lets the op allocate its result as usual. The same kernels run either way, so the values are the same
+    bits; what is saved is an allocation per op.
+
+    One Scratch serves a whole update: a forward's activations are read by its backward before the next forward
+    of the same shape writes them again (the order of TD3.update and SAC.update), so the update touches the few
+    blocks a fresh allocation would have reused, not one set per call site (a bigger footprint than the 2 MB L2:
+    slower in the training loop, measured, benchmarks/README.md)."""
     if bufs is None:
         return None
-    t = bufs.get(name)
-    if t is None or t.shape != shape:
-        t = bufs[name] = torch.empty(shape)
+    t = bufs.get((name, shape))
+    if t is None:
+        t = bufs[(name, shape)] = torch.empty(shape)
     return t
 
 

@@ -42,9 +42,8 @@ class SAC(StackedAgent):
         self.opts = {"actor_opt": (self.actor_opt, self.actor.flat), "critic_opt": (self.critic_opt, self.critic.flat),
                      "alpha_opt": (self.alpha_opt, self.alpha_flat)}
         self._scale_np, self._offset_np = self.actor.scale.numpy(), self.actor.offset.numpy()
-        self._scratch: dict[str, Scratch] = {site: {} for site in ("actor_next", "critic_target", "critic", "actor",
-                                                                     "q_pi")}
-        """per call site of `update`, the tensors its intermediate results are written into (training.optim.scratch)"""
+        self._scratch: Scratch = {}
+        """the tensors `update` writes its intermediate results into (training.optim.scratch)"""
 
     def act(self, obs: np.ndarray, rngs=None) -> np.ndarray:
         """Exploration actions (K, act): a sample of the squashed Gaussian policy (noise from seed k's generator)."""
@@ -67,26 +66,26 @@ class SAC(StackedAgent):
         alpha = self.log_alpha.exp().view(K, 1, 1)
         # --- critic: y = r + gamma (1 - terminal) (min_i Q'_i(s', a') - alpha log pi(a'|s')) ---
         pa = actor.flat.p
-        next_a, next_logp, _ = actor.sample(pa, self.actor_obs(b.next_obs), self.randn(B), ws["actor_next"])
-        q_next, _ = Q.forward(self.critic_target.p, critic_input(b.next_obs, next_a, 2, ws["critic_target"]),
-                              ws["critic_target"])
+        next_a, next_logp, _ = actor.sample(pa, self.actor_obs(b.next_obs), self.randn(B), ws)
+        q_next, _ = Q.forward(self.critic_target.p, critic_input(b.next_obs, next_a, 2, ws),
+                              ws)
         soft_next = torch.addcmul(q_next.view(K, 2, B, 1).amin(1), alpha, next_logp, value=-1.0)
         y = torch.addcmul(b.reward, b.not_done, soft_next, value=cfg.gamma)
-        q, saved = Q.forward(pc, critic_input(b.obs, b.action, 2, ws["critic"]), ws["critic"])
+        q, saved = Q.forward(pc, critic_input(b.obs, b.action, 2, ws), ws)
         diff = q.view(K, 2, B, 1) - y.unsqueeze(1)
-        Q.backward(pc, saved, diff.mul_(2.0 / B).view(2 * K, B, 1), self.critic.flat.g, bufs=ws["critic"])
+        Q.backward(pc, saved, diff.mul_(2.0 / B).view(2 * K, B, 1), self.critic.flat.g, bufs=ws)
         self.critic_opt.step()
         # --- actor: minimise alpha log pi(a|s) - min_i Q_i(s, a), a ~ pi(.|s) reparameterised ---
-        a, logp, a_saved = actor.sample(pa, self.actor_obs(b.obs), self.randn(B), ws["actor"])
-        q, saved = Q.forward(pc, critic_input(b.obs, a, 2, ws["q_pi"]), ws["q_pi"])
+        a, logp, a_saved = actor.sample(pa, self.actor_obs(b.obs), self.randn(B), ws)
+        q, saved = Q.forward(pc, critic_input(b.obs, a, 2, ws), ws)
         q = q.view(K, 2, B, 1)
         q_min = q.amin(1, keepdim=True)
         is_min = (q == q_min).float()  # amin's gradient: shared evenly between tied critics
         dq = is_min.div_(is_min.sum(1, keepdim=True)).mul_(-1.0 / B)
-        dx = Q.backward(pc, saved, dq.view(2 * K, B, 1), None, need_input_grad=True, bufs=ws["q_pi"])
+        dx = Q.backward(pc, saved, dq.view(2 * K, B, 1), None, need_input_grad=True, bufs=ws)
         assert dx is not None
         da = dx[..., self.obs_dim:].reshape(K, 2, B, self.act_dim).sum(1)
-        actor.backward_sample(pa, a_saved, alpha / B, da, actor.flat.g, ws["actor"])
+        actor.backward_sample(pa, a_saved, alpha / B, da, actor.flat.g, ws)
         self.actor_opt.step()
         # --- temperature: alpha tracks the target entropy; d/dlog_alpha of -log_alpha (log pi + H) ---
         torch.mean(logp + self.target_entropy, dim=(1, 2), out=self.alpha_flat.g["log_alpha"]).neg_()

@@ -41,8 +41,10 @@ class TD3(StackedAgent):
         self._scale_np, self._offset_np = self.actor.scale.numpy(), self.actor.offset.numpy()
         self._low_np, self._high_np = self.actor.low.numpy(), self.actor.high.numpy()
         self._q1p = members(self.critic.flat.p, slice(0, None, 2))  # the first critic of every seed (views)
-        self._scratch: dict[str, Scratch] = {site: {} for site in ("actor_target", "critic_target", "critic", "actor", "q1")}
-        """per call site of `update`, the tensors its intermediate results are written into (training.optim.scratch)"""
+        self._scratch: Scratch = {}
+        """the tensors `update` writes its intermediate results into (training.optim.scratch)"""
+        self._dq1: Tensor | None = None
+        """d(-mean Q1)/dQ1 = -1/B everywhere, the same every update"""
 
     def act(self, obs: np.ndarray, rngs: list[np.random.Generator]) -> np.ndarray:
         """Exploration actions (K, act): actor + N(0, expl_noise * scale), clipped to the bounds."""
@@ -74,15 +76,15 @@ class TD3(StackedAgent):
         # --- critic: y = r + gamma (1 - terminal) min_i Q'_i(s', pi'(s') + clipped noise) ---
         noise = self.randn(B).mul_(self.noise_std)
         noise = torch.maximum(torch.minimum(noise, self.noise_clip, out=noise), self._neg_noise_clip, out=noise)
-        next_a = actor.forward(self.actor_target.p, self.actor_obs(b.next_obs), ws["actor_target"])
+        next_a = actor.forward(self.actor_target.p, self.actor_obs(b.next_obs), ws)
         next_a = torch.clamp(next_a.add_(noise), actor.low, actor.high, out=next_a)
-        q_next, _ = Q.forward(self.critic_target.p, critic_input(b.next_obs, next_a, 2, ws["critic_target"]),
-                              ws["critic_target"])
+        q_next, _ = Q.forward(self.critic_target.p, critic_input(b.next_obs, next_a, 2, ws),
+                              ws)
         y = torch.addcmul(b.reward, b.not_done, q_next.view(K, 2, B, 1).amin(1), value=cfg.gamma)
-        q, saved = Q.forward(pc, critic_input(b.obs, b.action, 2, ws["critic"]), ws["critic"])
+        q, saved = Q.forward(pc, critic_input(b.obs, b.action, 2, ws), ws)
         diff = q.view(K, 2, B, 1) - y.unsqueeze(1)
         Q.backward(pc, saved, diff.mul_(2.0 / B).view(2 * K, B, 1), self.critic.flat.g,
-                   bufs=ws["critic"])  # d loss / d Q
+                   bufs=ws)  # d loss / d Q
         self.critic_opt.step()
         self.updates += 1
         self._for_losses["critic"] = (diff, B)  # diff now holds (2 / B) (Q - y)
@@ -90,17 +92,16 @@ class TD3(StackedAgent):
             return
         # --- actor: maximise Q1(s, pi(s)); backpropagate through Q1 to the action, then the actor ---
         pa = actor.flat.p
-        a, a_saved = actor.forward_train(pa, self.actor_obs(b.obs), ws["actor"])
+        a, a_saved = actor.forward_train(pa, self.actor_obs(b.obs), ws)
         q1p = self._q1p
-        q1, saved = Q.forward(q1p, critic_input(b.obs, a, 1, ws["q1"]), ws["q1"])
-        dq1 = ws["q1"].get("dq")
-        if dq1 is None or dq1.shape != q1.shape:
-            dq1 = ws["q1"]["dq"] = torch.full_like(q1, -1.0 / B)  # d(-mean Q1)/dQ1, the same every update
-        dx = Q.backward(q1p, saved, dq1, None, need_input_grad=True, bufs=ws["q1"])
+        q1, saved = Q.forward(q1p, critic_input(b.obs, a, 1, ws), ws)
+        if self._dq1 is None or self._dq1.shape != q1.shape:
+            self._dq1 = torch.full_like(q1, -1.0 / B)
+        dx = Q.backward(q1p, saved, self._dq1, None, need_input_grad=True, bufs=ws)
         assert dx is not None
-        actor.backward_action(pa, a_saved, dx[..., self.obs_dim:], actor.flat.g, ws["actor"])
+        actor.backward_action(pa, a_saved, dx[..., self.obs_dim:], actor.flat.g, ws)
         self.actor_opt.step()
-        self._for_losses["actor"] = q1  # a scratch tensor: the next actor step overwrites it, and sets this again
+        self._for_losses["actor"] = q1.clone()  # q1 is a scratch tensor, which the next update overwrites
         # --- targets ---
         polyak_update(self.actor_target, self.actor.flat, cfg.tau)
         polyak_update(self.critic_target, self.critic.flat, cfg.tau)
