@@ -60,7 +60,10 @@ walks itself to `active`; a configure that fails then ends the process, exit sta
   terms is refused, naming them and the env options that remove them), subscribe to /odom
   if the layout has a free base. Fails, and stays unconfigured, with the reason logged.
 - activate: commands from the next state (on_state) or tick (timer) on; a policy with an
-  observation history (policies.history) starts its history again from that state.
+  observation history (policies.history) starts its history again from that state, and again
+  at each state whose /joint_states header.frame_id is `episode_start` (topics.EPISODE_START:
+  the bridge in `qmlp sim --interface robot` marks an episode's first state so; a robot never
+  does, and its history runs on from activation).
 - deactivate: publishes exactly one zero command (zero effort; the zero action), then no more.
 - cleanup: forgets the policy; shutdown: as deactivate if active. SIGINT/SIGTERM while active
   deactivates first, so the robot gets its zero command.
@@ -155,6 +158,7 @@ from .robot_interface import (
     same_layout,
 )
 
+_EPISODE_START = topics.EPISODE_START.encode()
 _TYPES = {"bool": ParameterType.PARAMETER_BOOL, "int": ParameterType.PARAMETER_INTEGER,
           "double": ParameterType.PARAMETER_DOUBLE, "string": ParameterType.PARAMETER_STRING}
 SUCCESS, FAILURE = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE
@@ -233,6 +237,8 @@ class RobotPolicyNode(LifecycleNode):
         subs.append(self.create_subscription(JointState, get("joint_states_topic").value, self.on_joint_states,
                                              self._state_qos, callback_group=self._control_group, raw=True))
         self._js_reader = cdr.JointStateReader()
+        self._history_restart_ns: int | None = None
+        """the stamp of the last state marked episode_start not yet acted on: the history starts again there"""
         self._clock_msg = Clock()  # what rclpy's time source takes, refilled from each raw /clock
         self._subs = subs
         self._subs_changed = threading.Event()
@@ -396,7 +402,10 @@ class RobotPolicyNode(LifecycleNode):
         js = self._js_reader.read(raw)
         if js is None:
             msg = deserialize_message(raw, JointState)
-            js = cdr.JointStateContent(topics.stamp_to_ns(msg.header.stamp), msg.name, msg.position, msg.velocity)
+            js = cdr.JointStateContent(topics.stamp_to_ns(msg.header.stamp), msg.name, msg.position, msg.velocity,
+                                       msg.header.frame_id.encode())
+        if js.frame_id == _EPISODE_START:
+            self._history_restart_ns = js.stamp_ns
         self._handle(ctl.joint_states(js.stamp_ns, js.name, js.position, js.velocity, self._now_ns(), t), None)
 
     def on_odom(self, msg: Odometry) -> None:
@@ -434,6 +443,9 @@ class RobotPolicyNode(LifecycleNode):
             self._publish_active(since_stamp_ns=state.stamp_ns)
         cand = self.active
         assert cand is not None
+        if self._history_restart_ns is not None and state.stamp_ns >= self._history_restart_ns:
+            reset_policy(cand.actor)  # an episode's first state (the simulator's mark): the history starts here
+            self._history_restart_ns = None
         values = command_values(cand.actor(state.obs.astype(np.float32)), self._gears, self.command_interface)
         if not np.all(np.isfinite(values)):
             self.counts["non_finite_actions"] += 1

@@ -56,6 +56,15 @@ class _Reader:
             raise _Bad
         self.at += n
 
+    def string_bytes(self) -> bytes:
+        """A string's bytes without its NUL, not decoded."""
+        n = self.u32()
+        if n == 0 or self.at + n > len(self.buf) or self.buf[self.at + n - 1] != 0:
+            raise _Bad
+        b = self.buf[self.at: self.at + n - 1]
+        self.at += n
+        return b
+
     def string(self) -> str:
         n = self.u32()
         if n == 0 or self.at + n > len(self.buf) or self.buf[self.at + n - 1] != 0:
@@ -107,6 +116,8 @@ class JointStateContent(NamedTuple):
     name: list[str]
     position: np.ndarray
     velocity: np.ndarray
+    frame_id: bytes = b""
+    """header.frame_id, undecoded (the bridge marks an episode's first state with topics.EPISODE_START)"""
 
 
 class JointStateReader:
@@ -126,7 +137,7 @@ class JointStateReader:
             r = _body(buf)
             sec, nanosec = _STAMP.unpack_from(buf, _ORIGIN)
             r.at += 8
-            r.skip_string()  # header.frame_id
+            frame_id = r.string_bytes()  # header.frame_id
             r.align(4)
             start, known = r.at, self._names_bytes
             if known and buf[start: start + len(known)] == known:  # the same count and strings: the same names
@@ -140,7 +151,7 @@ class JointStateReader:
         except (_Bad, UnicodeDecodeError):
             self._names_bytes = b""
             return None
-        return JointStateContent(sec * 1_000_000_000 + nanosec, self._names, position, velocity)
+        return JointStateContent(sec * 1_000_000_000 + nanosec, self._names, position, velocity, frame_id)
 
 
 def command(buf: bytes) -> tuple[str, np.ndarray] | None:

@@ -26,7 +26,7 @@ are neither published nor read:
 |-----------------------------|----------------------------|---------|----------------------|---------|
 | /clock                      | rosgraph_msgs/Clock        | clock   | every step and reset | published first |
 | /odom (free-base envs)      | nav_msgs/Odometry          | loop    | every step and reset | the free joint's body in `odom` (sim_bridge/odometry.py), the step's stamp; not published when the state is dropped |
-| /joint_states               | sensor_msgs/JointState     | loop    | every step and reset | as above, the step's stamp; not published when the state is dropped |
+| /joint_states               | sensor_msgs/JointState     | loop    | every step and reset | as above, the step's stamp; header.frame_id `episode_start` on an episode's first (a history policy starts again there); not published when the state is dropped |
 | /effort_controller/commands (sub) | std_msgs/Float64MultiArray | command | one per state | data in actuator order: efforts (`command_interface effort`, divided by the gear) or the action (`normalized`); layout.dim[0].label `stamp_ns=<stamp of the state it answers>` |
 Commands go through the same rules as actions (sim_bridge/stepper.py, Stepper.on_command); one whose
 label names no state (`stamp_ns=none`: a policy node's zero command at deactivate) counts `unstamped`.
@@ -313,6 +313,7 @@ class BridgeNode(Node):
         self.joints = joint_reader(self.core.env)
         self.msg_obs = JointState()
         self._episode_start = False
+        self._joints_marked = False  # interface robot: /joint_states' frame_id is EPISODE_START (an episode's first)
         self.msg_step = JointState(name=list(T.STEP_FIELDS))
         self.msg_joints = JointState(name=list(self.joints.names))
         self.msg_clock = Clock()
@@ -651,6 +652,10 @@ class BridgeNode(Node):
         self.pub_clock.publish(self.msg_clock)
         if not self.stepper.observe(ns, terminal):
             return  # dropped: neither message goes out
+        if self._episode_start != self._joints_marked:  # set only when it changes (a string setter)
+            self.msg_joints.header.frame_id = T.EPISODE_START if self._episode_start else ""  # a history restarts
+            self._joints_marked = self._episode_start
+        self._episode_start = False
         if self.pub_odom is not None:
             self.pub_odom.publish(self.msg_odom)
         self.pub_joints.publish(self.msg_joints)

@@ -36,6 +36,7 @@ def test_joint_states_of_every_shape_read_as_rclpy_writes_them():
         assert got is not None, trial
         assert got.stamp_ns == m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
         assert got.name == list(m.name), trial
+        assert got.frame_id == m.header.frame_id.encode(), trial
         assert got.position.tolist() == m.position.tolist() and got.velocity.tolist() == m.velocity.tolist(), trial
 
 

@@ -224,3 +224,19 @@ def test_robot_interface_lockstep_equals_eval(ros_domain, tmp_path, request, env
     assert (c.get(T.ODOM, 0) > 0) == (env == "Ant-v5")
     if env == "Ant-v5":  # the free base: one /odom per state, with its stamp
         assert {o.stamp_ns for o in rec.odoms} == {s.stamp_ns for s in rec.joint_states}
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(200)
+def test_robot_interface_with_an_observation_history_equals_eval(ros_domain, tmp_path):
+    """A history-3 policy through the robot interface: the bridge marks each episode's first /joint_states
+    (header.frame_id episode_start) and the robot node starts the history again there, as `qmlp eval` does at
+    each reset; without the mark the history would run on across episodes and the second one would differ."""
+    env = "HalfCheetah-v5"
+    pol = random_policy(tmp_path / "h3.safetensors", env, "qmlp", seed=5, obs_history=3)
+    bag = tmp_path / "bag"
+    rep = check_parity(ParityConfig(str(pol), env, episodes=3, seed=7, max_episode_steps=ROBOT_STEPS[env],
+                                    bag=str(bag), interface="robot", command_interface="normalized"))
+    assert rep.ok, rep.render()
+    assert rep.first_difference is None and rep.ros_lengths == rep.eval_lengths
+    assert rep.ros_returns == pytest.approx(rep.eval_returns, abs=1e-9)
