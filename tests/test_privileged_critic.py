@@ -25,9 +25,10 @@ from training.trainer import Trainer, train
 
 PERTURBED = {"obs_latency_steps": [0, 2], "action_latency_steps": [0, 1], "mass_scale": [0.8, 1.2],
              "friction_scale": [0.8, 1.2], "obs_noise": 0.01}
-CFG = dict(env="HalfCheetah-v5", algo="td3", actor="qmlp", seed=3, steps=2000, start_steps=1000, batch_size=32,
-           hidden=16, critic_hidden=32, eval_every=500, eval_episodes=1, checkpoint_every=1000, buffer_size=5000,
-           obs_history=3, perturbations=PERTURBED, privileged_critic=True)
+# episodes of 250 steps: a run stopped at 500 stops at an episode end and a checkpoint
+CFG = dict(env="HalfCheetah-v5", algo="td3", actor="qmlp", seed=3, steps=1000, start_steps=500, batch_size=32,
+           hidden=16, critic_hidden=32, eval_every=250, eval_episodes=1, checkpoint_every=500, buffer_size=5000,
+           obs_history=3, perturbations=PERTURBED, privileged_critic=True, env_kwargs={"max_episode_steps": 250})
 QUIET = dict(progress_bar=False, log=lambda *a, **k: None)
 
 
@@ -76,7 +77,7 @@ def table(run_dir) -> list[tuple]:
 @pytest.mark.timeout(300)
 def test_privileged_run_is_reproducible_resumable_and_ships_an_ordinary_policy(tmp_path):
     train(TrainConfig(**CFG), tmp_path / "whole", **QUIET)
-    train(TrainConfig(**{**CFG, "steps": 1000}), tmp_path / "split", **QUIET)  # ends at an episode end
+    train(TrainConfig(**{**CFG, "steps": 500}), tmp_path / "split", **QUIET)  # ends at an episode end
     train(TrainConfig(**CFG), tmp_path / "split", **QUIET)  # resumes from that checkpoint
     whole = table(tmp_path / "whole")
     assert table(tmp_path / "split") == whole
