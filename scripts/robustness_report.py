@@ -98,11 +98,19 @@ def measure(files: list[Path], bags: Path, episodes: int, seed: int, levels: int
             print(f"[{done + 1}/{total}] {cell.run_name}: {cell.name}", file=sys.stderr, flush=True)
 
     cells = rr.plan(rr.sources(files), rr.levels_for(KINDS, levels), bags)
-    results = []
+    results, retried = [], set()
     for i, c in enumerate(cells):
         progress(i, len(cells), c)
         with bench_lock(lock):
-            results.append(rr.run_cell(c, bags, episodes, seed, max_episode_steps))
+            try:
+                results.append(rr.run_cell(c, bags, episodes, seed, max_episode_steps))
+            except rr.CellFailed as e:  # a bag short of an episode (the recorder lost messages): once more.
+                # The cell is lockstep and seeded, so a complete second run is the same measurement.
+                failed = bags / "bags" / c.run_name / c.name
+                failed.rename(failed.with_name(c.name + ".failed"))  # kept beside it, to look into
+                print(f"  {e}; running the cell again (that bag kept as {c.name}.failed)", file=sys.stderr, flush=True)
+                retried.add((c.run_name, c.name))
+                results.append(rr.run_cell(c, bags, episodes, seed, max_episode_steps))
     policies = {}
     for f in files:
         pol = load_policy(f)
@@ -113,7 +121,8 @@ def measure(files: list[Path], bags: Path, episodes: int, seed: int, levels: int
                             "command": _command(f)}
     cells = [{"policy": r.cell.run_name, "kind": r.cell.kind, "level": r.cell.level,
               "mean": r.evaluation.mean_return, "std": r.evaluation.std_return, "returns": r.evaluation.returns,
-              "lengths": r.lengths, "watchdog": r.watchdog, "steps_per_s": r.steps_per_s} for r in results]
+              "lengths": r.lengths, "watchdog": r.watchdog, "steps_per_s": r.steps_per_s,
+              "retried": (r.cell.run_name, r.cell.name) in retried} for r in results]
     return {"env": ENV, "episodes": episodes, "seed": seed, "max_episode_steps": max_episode_steps,
             "kinds": list(KINDS), "policies": policies, "cells": cells}
 
