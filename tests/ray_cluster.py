@@ -3,7 +3,7 @@
 Every node gets its own --temp-dir (so its workers' scratch directories, `qmlp-scratch/` in it,
 are its own), CPUs and ports, and advertises LOOPBACK. A node is stopped, or killed, by the
 PIDs of its own process tree (the `ray start` process and its descendants, read from /proc),
-never with `ray stop`, which ends every Ray process on the machine.
+never with Ray's own stop command, which ends every Ray process on the machine.
 """
 
 from __future__ import annotations
