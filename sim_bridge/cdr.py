@@ -50,12 +50,6 @@ class _Reader:
         self.at = at + 4
         return _U32.unpack_from(self.buf, at)[0]
 
-    def skip_string(self) -> None:
-        n = self.u32()
-        if n == 0 or self.at + n > len(self.buf):
-            raise _Bad
-        self.at += n
-
     def string_bytes(self) -> bytes:
         """A string's bytes without its NUL, not decoded."""
         n = self.u32()
@@ -66,12 +60,7 @@ class _Reader:
         return b
 
     def string(self) -> str:
-        n = self.u32()
-        if n == 0 or self.at + n > len(self.buf) or self.buf[self.at + n - 1] != 0:
-            raise _Bad
-        s = self.buf[self.at: self.at + n - 1].decode("utf-8")
-        self.at += n
-        return s
+        return self.string_bytes().decode("utf-8")
 
     def doubles(self) -> np.ndarray:
         """A sequence<double> as a read-only view of the bytes."""
