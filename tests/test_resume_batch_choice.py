@@ -50,6 +50,25 @@ def test_a_name_matching_nothing_says_what_is_there(shared_out, capsys):
     assert "no run directory of seed 0 for --algo sac" in err and "Pendulum-v1-td3-qmlp-s0" in err
 
 
+def test_a_batch_whose_seeds_stopped_at_different_steps_resumes_each_step_group(tmp_path, capsys):
+    # the situation of a batch killed on an env whose episodes vary in length (Hopper SAC, seeds 3-4: their
+    # checkpoints at 225,161 and 225,311): made here by taking seed 1 alone further than seed 0
+    base = [a for a in TINY if a not in ("--seeds", "0")]
+    out = tmp_path / "runs"
+    assert main(["train", *base, "--seeds", "0-1", "--out", str(out)]) == 0
+    s0, s1 = out / "Pendulum-v1-td3-qmlp-s0", out / "Pendulum-v1-td3-qmlp-s1"
+    assert main(["train", "--resume", str(s1), "--steps", "300"]) == 0
+    capsys.readouterr()
+    assert main(["train", "--seeds", "0-1", "--resume", str(out), "--steps", "400"]) == 0
+    said = capsys.readouterr().out
+    assert "different steps (seed 0 at step 200; seed 1 at step 300)" in said and "one batch per step" in said
+    assert said.count("done: seed") == 2
+    from training.checkpoint import checkpoint_step
+
+    assert checkpoint_step(s0) == checkpoint_step(s1) == 400
+    assert rows(s0) == rows(s1) == 5  # evaluations at 0, 100, 200, 300, 400: none lost, none twice
+
+
 def load_queue():
     spec = importlib.util.spec_from_file_location("train_queue", Path(__file__).parents[1] / "scripts/train_queue.py")
     mod = importlib.util.module_from_spec(spec)

@@ -31,6 +31,12 @@ def save_checkpoint(run_dir: Path, state: dict, step: int) -> Path:
     return path
 
 
+def checkpoint_step(run_dir: Path) -> int | None:
+    """The step of a run's newest complete checkpoint, or None if it has none yet (read from the pointer alone)."""
+    ptr = run_dir / "checkpoint" / "latest.json"
+    return int(json.loads(ptr.read_text())["step"]) if ptr.is_file() else None
+
+
 def load_checkpoint(run_dir: Path) -> dict | None:
     """The newest complete training state of a run, or None if it has none yet."""
     ptr = run_dir / "checkpoint" / "latest.json"

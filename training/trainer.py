@@ -37,7 +37,8 @@ whatever K is:
 - a batch can be resumed as a batch, `qmlp train --seeds ... --resume PARENT`, when every
   seed's latest checkpoint is at the same step, which is always so for envs whose episodes
   all have the same length (HalfCheetah: 1,000 steps) and otherwise only by chance. Where
-  they differ, the error says so and each seed can be resumed alone.
+  they differ, Trainer refuses, and `qmlp train --seeds ... --resume PARENT` resumes one batch per
+  common step, one after another (qmlp_ros.cli.train_cmd.step_groups).
 
 A seed of a batch computes the same mathematics as a run of that seed alone (a test checks
 the update seed by seed); its floating-point results can differ from a lone run's in the

@@ -126,6 +126,29 @@ def batch_run_config(args: argparse.Namespace, seed: int) -> Path:
                    "say which to resume with --env, --algo and --actor")
 
 
+def step_groups(seeds: list[int], run_dirs: list[Path]) -> list[tuple[list[int], list[Path]]]:
+    """The seeds of a batch to resume, grouped by the step of their latest checkpoints (earliest first).
+
+    A batch steps its seeds together, so it resumes only from one common step; seeds whose checkpoints
+    differ (a run killed between two seeds' episode ends, on an env whose episodes vary in length, or a
+    seed resumed alone further) are resumed as one batch per step, one after another, which is what each
+    seed would compute resumed alone."""
+    from training.checkpoint import checkpoint_step
+
+    groups: dict[int, tuple[list[int], list[Path]]] = {}
+    for seed, d in zip(seeds, run_dirs, strict=True):
+        step = checkpoint_step(d)
+        g = groups.setdefault(-1 if step is None else step, ([], []))
+        g[0].append(seed)
+        g[1].append(d)
+    if len(groups) > 1:
+        where = "; ".join(f"seed{'s' * (len(s) > 1)} {', '.join(map(str, s))} at "
+                          f"{'no checkpoint' if step < 0 else f'step {step:,}'}" for step, (s, _) in sorted(groups.items()))
+        print(f"the seeds' latest checkpoints are at different steps ({where}): resuming one batch per step, "
+              "one after another", flush=True)
+    return [groups[step] for step in sorted(groups)]
+
+
 def run_seeds(args: argparse.Namespace) -> int:
     from sim_bridge.envs import EnvError
     from training.config import TrainConfig
@@ -156,7 +179,9 @@ def run_seeds(args: argparse.Namespace) -> int:
             raise CLIError(f"{', '.join(busy)} already hold runs; continue with --seeds {args.seeds} "
                            f"--resume {args.out or 'runs'}, or choose another --out")
     try:
-        results = train_seeds(cfg, seeds, run_dirs)
+        results = []
+        for group_seeds, group_dirs in step_groups(seeds, run_dirs) if args.resume else [(seeds, run_dirs)]:
+            results += train_seeds(cfg, group_seeds, group_dirs)
     except EnvError as e:
         raise CLIError(str(e)) from None
     except TypeError as e:  # an option the env does not take
