@@ -62,7 +62,7 @@ def test_a_batch_whose_seeds_stopped_at_different_steps_resumes_each_step_group(
     assert main(["train", "--seeds", "0-1", "--resume", str(out), "--steps", "400"]) == 0
     said = capsys.readouterr().out
     assert "different steps (seed 0 at step 200; seed 1 at step 300)" in said and "one batch per step" in said
-    assert said.count("done: seed") == 2
+    assert said.count("done: seed") == 2 and "resumed seed 0 at step 200" in said
     from training.checkpoint import checkpoint_step
 
     assert checkpoint_step(s0) == checkpoint_step(s1) == 400

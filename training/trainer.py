@@ -421,7 +421,8 @@ class Trainer:
             r.ckpt_step = self.t
         self.buffer.load([r.run_dir / "checkpoint" / "buffer" for r in self.runs], int(have[0]["buffer_total"]))
         if self.batch:
-            self.log(f"resumed {self.K} seeds at step {self.t:,}", flush=True)
+            who = f"{self.K} seeds" if self.K > 1 else f"seed {self.runs[0].cfg.seed}"
+            self.log(f"resumed {who} at step {self.t:,}", flush=True)
         else:
             r = self.runs[0]
             self.log(f"resumed {r.run_dir} at step {self.t:,} ({r.progress.rows} evaluations kept)", flush=True)
