@@ -15,6 +15,7 @@ results/robustness/candidates/, which scripts/robustness_report.py measures besi
 from __future__ import annotations
 
 import json
+import shlex
 import shutil
 import sys
 from pathlib import Path
@@ -29,12 +30,13 @@ PRESET_FLAGS = ("env", "algo", "actor", "steps", "seed")
 
 
 def perturbation_flags(cfg: dict) -> str:
-    """The `qmlp train` flags of a config's obs_history, privileged critic and perturbations ('' for a nominal run)."""
-    out = [f"--obs-history {cfg['obs_history']}"] if cfg.get("obs_history", 1) != 1 else []
-    out += ["--privileged-critic"] if cfg.get("privileged_critic") else []
-    for k, v in (cfg.get("perturbations") or {}).items():
-        out.append(f"--{k.replace('_', '-')} " + (" ".join(f"{x:g}" for x in v) if isinstance(v, list) else f"{v:g}"))
-    return " ".join(out)
+    """The `qmlp train` flags of a config's obs_history, privileged critic and perturbations ('' for a nominal run),
+    each written as `qmlp sweep` writes a setting (qmlp_ros.cli.sweep_cmd.setting_flags)."""
+    from qmlp_ros.cli.sweep_cmd import setting_flags
+
+    given = {"obs_history": cfg.get("obs_history", 1) != 1, "privileged_critic": bool(cfg.get("privileged_critic")),
+             "perturbations": bool(cfg.get("perturbations"))}
+    return shlex.join(f for k, on in given.items() if on for f in setting_flags(k, cfg[k]))
 
 
 def main(run_dir: str, seeds: str | None = None, out: str | None = None, dest_dir: str | None = None) -> int:
