@@ -61,6 +61,11 @@ old policy answers every observation until then, so no control step is missed.
 
 Bad input: an observation of the wrong length or holding NaN/Inf gets no action; it is
 counted (policy_status) and logged at most once per log_throttle_s.
+
+Exit (SIGINT/SIGTERM): the last status, then a wait of at most sim_bridge.ros_process.EXIT_ACK_S
+(8 s) until every reader has acknowledged every action and status, so that a recorder that
+missed one still gets it and the rest of /qmlp/action (ros_process.wait_until_acked); the robot
+interface does the same for its commands.
 """
 
 from __future__ import annotations
@@ -75,7 +80,6 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.callback_groups import CallbackGroup
-from rclpy.duration import Duration
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -84,7 +88,7 @@ from policies.history import reset_policy
 from sim_bridge import topics
 from sim_bridge.diagnostics import Report, Reporter
 from sim_bridge.diagnostics_msg import diagnostic_array as report_to_msg
-from sim_bridge.ros_process import Pump, run_node
+from sim_bridge.ros_process import EXIT_ACK_S, Pump, run_node, wait_until_acked
 
 from .policy_swap import Candidate, SwapRejected, validate
 
@@ -296,9 +300,13 @@ class PolicyNode(Node):
 
 
 def close(node: PolicyNode) -> None:
-    """The last status (once the services' thread is gone), and the counts on stdout."""
+    """The last status (once the services' thread is gone), then the wait until every reader has acknowledged
+    every action and status (a recorder that missed one gets it repaired: sim_bridge.ros_process.wait_until_acked),
+    and the counts on stdout."""
     node.publish_status()
-    node.status_pub.wait_for_all_acked(Duration(seconds=1.0))
+    late = wait_until_acked((node.action_pub, node.active_pub, node.status_pub, node.diag_pub))
+    if late:
+        node.get_logger().warning(f"at exit, not acknowledged by every reader within {EXIT_ACK_S:g} s: {', '.join(late)}")
     print("policy_node counts: " + json.dumps(node.status()), flush=True)
 
 

@@ -126,7 +126,6 @@ from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.clock import Clock as RclpyClock
 from rclpy.clock import ClockType
-from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -141,7 +140,7 @@ from policies.layout import LayoutError, ObservationLayout, OdomState
 from sim_bridge import cdr, topics
 from sim_bridge.diagnostics import Reporter, Window
 from sim_bridge.layouts import policy_layout
-from sim_bridge.ros_process import Pump
+from sim_bridge.ros_process import EXIT_ACK_S, Pump, wait_until_acked
 
 from .policy_node import CONTROL_WAIT_S, LATENCY_WINDOW, ControlPath, declare_shared_parameters, diagnostic_array
 from .policy_swap import Candidate, SwapRejected, validate
@@ -594,10 +593,14 @@ class RobotPolicyNode(LifecycleNode):
             time.monotonic(), self.lifecycle_state, self.lifecycle_state == "active", self.all_counts(), extra, lat)))
 
     def close(self) -> None:
-        """At exit (services' thread gone): deactivate if active (the zero command), the last status."""
+        """At exit (services' thread gone): deactivate if active (the zero command), the last status, then the
+        wait until every reader has acknowledged every command and status (a recorder that missed one gets it
+        repaired: sim_bridge.ros_process.wait_until_acked)."""
         if self._serving:
             self.trigger_deactivate()
-            self.command_pub.wait_for_all_acked(Duration(seconds=1.0))
         self.publish_status()
-        self.status_pub.wait_for_all_acked(Duration(seconds=1.0))
+        late = wait_until_acked((self.command_pub, self.active_pub, self.status_pub, self.diag_pub))
+        if late:
+            self.get_logger().warning(f"at exit, not acknowledged by every reader within {EXIT_ACK_S:g} s: "
+                                      f"{', '.join(late)}")
         print("policy_node counts: " + json.dumps(self.status()), flush=True)

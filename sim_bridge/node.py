@@ -95,6 +95,11 @@ messages between DDS and it, steps the core and publishes.
 - bad actions, by the rule in core.py: wrong length, NaN or Inf: rejected (counted,
   logged at most once a second), the bridge keeps waiting; out of bounds: clipped to the
   bounds, applied, FLAG_CLIPPED, counted. Nothing non-finite reaches MuJoCo.
+- exit (episodes done, or SIGINT/SIGTERM): the last bridge_status, then a wait of at most
+  ros_process.EXIT_ACK_S (8 s) until every reader has acknowledged every message of every topic:
+  a recorder that missed a message (descheduled, its queue full) holds the rest of that topic
+  back until this writer repairs the hole after its next heartbeat (Fast DDS: every 3 s), and a
+  bridge that exited first lost the recording's tail (ros_process.wait_until_acked).
 
 ## Parameters (all changeable at runtime unless marked; a bad value is refused with the reason)
 <!-- params:begin (written from sim_bridge/params.py by `python -m sim_bridge.params`; tests/test_core_params.py keeps it equal) -->
@@ -161,7 +166,6 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
@@ -188,7 +192,15 @@ from .params import (
     effective_latency,
     problems,
 )
-from .ros_process import Pump, RosArgsError, run_node, serve_ready, set_wakeup_preemption
+from .ros_process import (
+    EXIT_ACK_S,
+    Pump,
+    RosArgsError,
+    run_node,
+    serve_ready,
+    set_wakeup_preemption,
+    wait_until_acked,
+)
 from .sim_state import mujoco_state_reader
 from .stepper import NO_STAMP, Decision, Kind, Stepper, Verdict
 
@@ -801,10 +813,19 @@ class BridgeNode(Node):
         return self._reporter.report(now, state, state == "running", counts, extra, latency)
 
     def finish(self) -> None:
-        """Publish the last status and give subscribers a moment to receive what was sent."""
+        """Publish the last status, then wait until every reader has acknowledged every message of every
+        topic (at most ros_process.EXIT_ACK_S): a recorder that missed a message then still gets it, and
+        the rest of that topic, before this process's writers are gone (ros_process.wait_until_acked)."""
         self._publish_status("done" if self.done else "stopped")
-        for pub in (self.pub_step, self.pub_episode, self.pub_status, self.pub_diag):
-            pub.wait_for_all_acked(Duration(seconds=1.0))
+        t0 = time.monotonic()
+        late = wait_until_acked((self.pub_clock, self.pub_odom, self.pub_joints, self.pub_obs, self.pub_step,
+                                 self.pub_state, self.pub_episode, self.pub_perturb, self.pub_status, self.pub_diag))
+        if late:
+            self.get_logger().warning(f"at exit, not acknowledged by every reader within {EXIT_ACK_S:g} s: "
+                                      f"{', '.join(late)} (a reader that lags, or was killed: its copy may lack "
+                                      "the last messages)")
+        elif (took := time.monotonic() - t0) > 0.5:
+            self.get_logger().info(f"at exit, every reader acknowledged every message after {took:.2f} s")
 
     def close(self) -> None:
         self.core.close()

@@ -10,6 +10,8 @@
   our own without waiting, at the cost of one wait when none is ready.
 - `set_wakeup_preemption()`: whether this process's threads, woken by a message, may preempt
   the thread running on their CPU (off for parts whose timing does not matter).
+- `wait_until_acked()`: at exit, wait until every reader has acknowledged what a node published
+  (the bridge and both policy nodes, so that a recorder that missed a message gets it repaired).
 
 Private rclpy API used here, and why (each pinned by tests/test_ros_process.py, so an rclpy
 upgrade that changes it fails there, not in a closed loop):
@@ -207,6 +209,38 @@ def serve_ready(executor: SingleThreadedExecutor, limit: int) -> int:
         if exc is not None:
             raise exc
     return ran
+
+
+EXIT_ACK_S = 8.0
+"""at exit, the longest wait for every reader to acknowledge every message (wait_until_acked): above two of
+Fast DDS's 3 s heartbeat periods (one to learn of a hole and repair it, one more for the acknowledgement),
+below the 10 s that `qmlp sim` gives a part it stops before it kills it"""
+
+
+def wait_until_acked(publishers: Iterable[Any], timeout_s: float = EXIT_ACK_S) -> list[str]:
+    """Wait until every matched reliable reader has acknowledged every message of `publishers` (None
+    entries skipped), all within one `timeout_s`; returns the topics not acknowledged in time.
+
+    Why at exit, and why this long: a reliable reader that misses one message (a descheduled
+    recorder whose shared-memory queue was full) holds every later message of that topic back until
+    the writer repairs the hole, and a Fast DDS writer repairs it only once it has sent a heartbeat
+    (every 3 s by default, or now and then piggybacked on its data). A process that exits
+    first takes its writers and the repair with it: the reader never delivers the held messages,
+    and the bag ends that topic early. Seen in 4 of 41 recorded `qmlp sim` runs on a loaded 2-core
+    machine: the last 30-536 messages of /clock, /joint_states, /qmlp/observation or /qmlp/step
+    missing, the recorder's own counts as short as the bag's, the run reported ok. A reader that
+    lags or was killed (its endpoint lingers until its lease ends) costs the whole `timeout_s`."""
+    from rclpy.duration import Duration
+
+    deadline = time.monotonic() + timeout_s
+    late = []
+    for pub in publishers:
+        if pub is None:
+            continue
+        left_ns = max(0, int((deadline - time.monotonic()) * 1e9))
+        if not pub.wait_for_all_acked(Duration(nanoseconds=left_ns)):
+            late.append(pub.topic_name)
+    return late
 
 
 def set_wakeup_preemption(preempt: bool) -> bool:

@@ -1,16 +1,21 @@
-"""Faults: the recorder or the bridge dies (SIGKILL) while the loop runs.
+"""Faults: the recorder or the bridge dies (SIGKILL), or the recorder stalls, while the loop runs.
 
 - Recorder killed: the loop goes on without it; `qmlp bag recover` gives back everything but
   the last second (the recorder flushes its chunk every 0.5 s), from the run's first step on.
 - Bridge killed: the policy node and the recorder stay up; stopped with SIGINT afterwards,
   the recorder finishes the bag (no recovery needed) and it holds every action the policy
   node sent; the launcher reports the bridge's death as a failure.
+- Recorder stalled (SIGSTOP) from the first step to seconds after the last: the bag still holds
+  every message of every per-step topic, since the bridge and the policy node wait at exit until
+  every reader has acknowledged everything (sim_bridge.ros_process.wait_until_acked).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -25,6 +30,9 @@ from tests.ros_helpers import qmlp_cmd, wait_for
 
 pytestmark = [pytest.mark.ros]
 ENV = "HalfCheetah-v5"
+STALL_S = 0.4
+"""how long the stalled-recorder test stops the recorder: long enough to fill its shared-memory queue, short
+of the ~1 s in which Fast DDS gives up on a port that is not read (then nothing reaches it for seconds)"""
 
 
 
@@ -99,3 +107,30 @@ def test_bridge_killed_policy_node_and_recorder_stay_up_and_the_bag_is_finished(
     # the policy node answered every observation it got, the recorder kept every one of both
     assert counts[T.ACTION] == policy["actions"] == policy["observations"] == counts[T.OBSERVATION]
     assert counts[T.STEP] >= 300
+
+
+@pytest.mark.timeout(120)
+def test_recorder_stalled_near_the_runs_end_still_records_every_message(closed_loop, tmp_path):
+    """A recorder descheduled while the loop steps misses messages (its shared-memory queue is full), and DDS
+    holds every later message of that topic back until the writer repairs the hole after its next heartbeat
+    (every 3 s). Stopped (SIGSTOP) for STALL_S from the first step, it leaves holes a second or so before the
+    run's end; before the fix the bridge waited for the acknowledgement of /qmlp/step (and three latched
+    topics) at most 1 s and of /clock, /joint_states, /qmlp/observation and /qmlp/sim_state not at all, and
+    exited before most repairs: the bag ended those topics early (their tails lost; qmlp sim still ok)."""
+    steps = 400
+    loop = closed_loop.start(small_policy(tmp_path / "p.safetensors"), ENV, episodes=1, max_episode_steps=steps)
+    recorder = loop.pids["recorder"]
+    wait_for(lambda: any(e.get("event") == "start" for e in list(loop.sim.monitor.events)), 60,
+             interval=0.002, what="the first episode's start")
+    os.kill(recorder, signal.SIGSTOP)
+    try:
+        time.sleep(STALL_S)
+    finally:
+        os.kill(recorder, signal.SIGCONT)
+    run = loop.finish()
+    counts = message_counts(run.bag)  # every message read, not the summary's statistics
+    with_reset = steps + 1  # the reset publishes an observation (and ticks the clock) too
+    expected = {T.CLOCK: with_reset, T.JOINT_STATES: with_reset, T.OBSERVATION: with_reset, T.SIM_STATE: with_reset,
+                T.STEP: steps, T.ACTION: with_reset}
+    assert {t: counts.get(t, 0) for t in expected} == expected, run.log_tails()
+    assert run.result.bridge_status["steps"] == steps
