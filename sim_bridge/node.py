@@ -98,8 +98,10 @@ messages between DDS and it, steps the core and publishes.
 - exit (episodes done, or SIGINT/SIGTERM): the last bridge_status, then a wait of at most
   ros_process.EXIT_ACK_S (8 s) until every reader has acknowledged every message of every topic:
   a recorder that missed a message (descheduled, its queue full) holds the rest of that topic
-  back until this writer repairs the hole after its next heartbeat (Fast DDS: every 3 s), and a
-  bridge that exited first lost the recording's tail (ros_process.wait_until_acked).
+  back until this writer repairs the hole after its next heartbeat, and a bridge that exited
+  first lost the recording's tail (ros_process.wait_until_acked). The project's Fast DDS profile
+  (ros_process.DDS_PROFILES_FILE) makes that heartbeat 100 ms (Fast DDS's default: 3 s), so the
+  wait takes ~0.1 s; the bridge logs how long it took.
 
 ## Parameters (all changeable at runtime unless marked; a bad value is refused with the reason)
 <!-- params:begin (written from sim_bridge/params.py by `python -m sim_bridge.params`; tests/test_core_params.py keeps it equal) -->
@@ -824,8 +826,9 @@ class BridgeNode(Node):
             self.get_logger().warning(f"at exit, not acknowledged by every reader within {EXIT_ACK_S:g} s: "
                                       f"{', '.join(late)} (a reader that lags, or was killed: its copy may lack "
                                       "the last messages)")
-        elif (took := time.monotonic() - t0) > 0.5:
-            self.get_logger().info(f"at exit, every reader acknowledged every message after {took:.2f} s")
+        else:
+            self.get_logger().info(f"at exit, every reader acknowledged every message after "
+                                   f"{time.monotonic() - t0:.3f} s")
 
     def close(self) -> None:
         self.core.close()

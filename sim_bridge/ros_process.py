@@ -1,7 +1,8 @@
 """ROS process plumbing, in one place: how every node process of the project starts, waits and stops.
 
 - The process environment: `ensure_local_discovery`, `child_env`, `PARENT_PID_VAR` (DDS stays
-  on this machine; a part started by `qmlp sim` knows its launcher and does not outlive it).
+  on this machine, with the project's Fast DDS profile `DDS_PROFILES_FILE`: a 100 ms writer heartbeat;
+  a part started by `qmlp sim` knows its launcher and does not outlive it).
 - `run_node()`: the one `main` of every node process (the bridge, the policy node, the
   recorder, the test responder). See its docstring for the order of start and stop.
 - `Pump`: a wait set over a few subscriptions, the fast path of the bridge's, the policy
@@ -35,6 +36,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import Any, Literal, Protocol, TypeVar
 
 import rclpy
@@ -48,10 +50,25 @@ PARENT_PID_VAR = "QMLP_PARENT_PID"
 PARENT_POLL_S = 0.5
 
 
+DDS_PROFILES_FILE = Path(__file__).with_name("fastdds_profiles.xml")
+"""the project's Fast DDS XML profile: a 100 ms heartbeat on every reliable writer (Fast DDS 2.14's default: 3 s),
+so a reader that missed a sample gets it repaired, and a writer's wait_until_acked ends, within ~0.1 s"""
+DDS_PROFILES_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+"""where Fast DDS looks for a profiles file: the first is what the shipped Fast DDS 2.14 reads, the second its
+name from Fast DDS 3 on; a user who set either keeps their own file, and ours is not named"""
+
+
 def ensure_local_discovery(env: dict | None = None) -> dict:
-    """Set ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unless the user set it; in `env` or os.environ."""
+    """The DDS environment of every project process, in `env` or os.environ, each unless the user set it:
+    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (discovery stays on this machine), and FASTRTPS_DEFAULT_PROFILES_FILE
+    naming DDS_PROFILES_FILE (the short writer heartbeat) where neither of DDS_PROFILES_VARS is set.
+
+    Fast DDS reads both when a process creates its first participant (rclpy.init), so setting them in
+    os.environ before that is enough; a child started with child_env() gets them too."""
     target: Any = os.environ if env is None else env
     target.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if not any(var in target for var in DDS_PROFILES_VARS):
+        target[DDS_PROFILES_VARS[0]] = str(DDS_PROFILES_FILE)
     return target
 
 
@@ -213,8 +230,9 @@ def serve_ready(executor: SingleThreadedExecutor, limit: int) -> int:
 
 EXIT_ACK_S = 8.0
 """at exit, the longest wait for every reader to acknowledge every message (wait_until_acked): above two of
-Fast DDS's 3 s heartbeat periods (one to learn of a hole and repair it, one more for the acknowledgement),
-below the 10 s that `qmlp sim` gives a part it stops before it kills it"""
+Fast DDS's default 3 s heartbeat periods (one to learn of a hole and repair it, one more for the acknowledgement:
+what a user's own profiles file, which replaces DDS_PROFILES_FILE, may bring back), below the 10 s that `qmlp sim`
+gives a part it stops before it kills it. With DDS_PROFILES_FILE's 100 ms heartbeat the wait takes ~0.1 s."""
 
 
 def wait_until_acked(publishers: Iterable[Any], timeout_s: float = EXIT_ACK_S) -> list[str]:
@@ -224,7 +242,10 @@ def wait_until_acked(publishers: Iterable[Any], timeout_s: float = EXIT_ACK_S) -
     Why at exit, and why this long: a reliable reader that misses one message (a descheduled
     recorder whose shared-memory queue was full) holds every later message of that topic back until
     the writer repairs the hole, and a Fast DDS writer repairs it only once it has sent a heartbeat
-    (every 3 s by default, or now and then piggybacked on its data). A process that exits
+    (periodic: every 3 s by default, 100 ms in the project's processes (DDS_PROFILES_FILE); or now and
+    then piggybacked on its data); a reader acknowledges only in answer to one, so even a wait with
+    nothing to repair lasts up to one heartbeat period (0.6-3.0 s, median 1.8 s, per `qmlp sim` run at
+    3 s; ~0.1 s at 100 ms). A process that exits
     first takes its writers and the repair with it: the reader never delivers the held messages,
     and the bag ends that topic early. Seen in 4 of 41 recorded `qmlp sim` runs on a loaded 2-core
     machine: the last 30-536 messages of /clock, /joint_states, /qmlp/observation or /qmlp/step

@@ -14,9 +14,9 @@ heartbeat, every 3 s by default (Fast DDS 2.14); in lockstep nothing else is in 
 waits that long. That happened once in CI at the 1 s watchdog this test used to run with: the
 watchdog's safe action stepped in (correct behaviour, but not what is under test here). The test
 therefore runs with WATCHDOG_S above one heartbeat period and bounds the longest wait of the loop
-by one heartbeat repair (STALL_S). A 50 ms heartbeat through a Fast DDS XML profile removed most
-such stalls here but made DDS discovery miss an endpoint in 12-22% of `qmlp sim` runs, so the
-project does not ship one (README, "DDS").
+by one heartbeat repair (STALL_S). Every project process now runs with a 100 ms writer heartbeat
+(sim_bridge/fastdds_profiles.xml, README "DDS"); the bounds stay those of Fast DDS's 3 s default,
+which a user's own profiles file brings back.
 """
 
 from __future__ import annotations

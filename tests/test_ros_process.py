@@ -1,4 +1,5 @@
-"""sim_bridge.ros_process: the private rclpy API it relies on, pinned; run_node's stop and close order.
+"""sim_bridge.ros_process: the private rclpy API it relies on, pinned; run_node's stop and close order; the
+process environment (local discovery, the project's Fast DDS profile unless the user named their own).
 
 If an rclpy upgrade changes `_rclpy.WaitSet`, `take_message` or the names of rclpy.init's
 errors, these tests fail, before any closed loop does.
@@ -11,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
@@ -22,7 +24,16 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import String
 
-from sim_bridge.ros_process import PARENT_PID_VAR, ROS_ARG_ERRORS, Pump, child_env, serve_ready
+from sim_bridge.ros_process import (
+    DDS_PROFILES_FILE,
+    DDS_PROFILES_VARS,
+    PARENT_PID_VAR,
+    ROS_ARG_ERRORS,
+    Pump,
+    child_env,
+    ensure_local_discovery,
+    serve_ready,
+)
 
 NODE_SCRIPT = '''
 import sys, time
@@ -53,6 +64,40 @@ def close(node):
 
 sys.exit(run_node(Tiny, run, argv=["tiny"], executor="thread", close=close))
 '''
+
+
+# --- the process environment ------------------------------------------------------------------
+FASTDDS_XML_NS = {"p": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+
+
+def test_every_child_gets_the_projects_dds_profile_a_100_ms_writer_heartbeat(monkeypatch):
+    """What `qmlp sim` gives each part (child_env) and every node process sets before rclpy.init
+    (ensure_local_discovery): FASTRTPS_DEFAULT_PROFILES_FILE, the variable the shipped Fast DDS 2.14 reads, naming
+    the package's profile, whose default DataWriter heartbeat is 100 ms (Fast DDS's own: 3 s)."""
+    for var in DDS_PROFILES_VARS:
+        monkeypatch.delenv(var, raising=False)
+    env = child_env(7)
+    assert env["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(DDS_PROFILES_FILE) and "FASTDDS_DEFAULT_PROFILES_FILE" not in env
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST" and env["ROS_DOMAIN_ID"] == "7"
+    assert ensure_local_discovery({})["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(DDS_PROFILES_FILE)
+    root = ET.parse(DDS_PROFILES_FILE).getroot()
+    assert [el.tag.split("}")[1] for el in root] == ["data_writer"], "one setting, nothing of participants"
+    (writer,) = root.findall("p:data_writer", FASTDDS_XML_NS)
+    assert writer.get("is_default_profile") == "true"
+    period = writer.find("p:times/p:heartbeatPeriod", FASTDDS_XML_NS)
+    assert period is not None
+    sec, nanosec = (int(period.findtext(f"p:{k}", namespaces=FASTDDS_XML_NS) or "x") for k in ("sec", "nanosec"))
+    assert (sec, nanosec) == (0, 100_000_000)
+
+
+@pytest.mark.parametrize("var", DDS_PROFILES_VARS)
+def test_a_users_own_dds_profiles_file_is_kept_and_ours_not_named(monkeypatch, tmp_path, var):
+    for v in DDS_PROFILES_VARS:
+        monkeypatch.delenv(v, raising=False)
+    mine = str(tmp_path / "mine.xml")
+    monkeypatch.setenv(var, mine)
+    for env in (child_env(), ensure_local_discovery({var: mine})):
+        assert {v: env.get(v) for v in DDS_PROFILES_VARS} == {v: mine if v == var else None for v in DDS_PROFILES_VARS}
 
 
 # --- private API: names and shapes ----------------------------------------------------------
