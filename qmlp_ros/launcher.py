@@ -11,6 +11,13 @@ project's Fast DDS profile, which every part gets: sim_bridge.ros_process.ensure
 recorder that missed a message gets it repaired, where a writer gone first cost the bag that topic's tail.
 Ctrl-C does the same early.
 
+A short bag is a failure too: once the recorder has finished the bag, the launcher compares the bag's
+message counts of /qmlp/step, /clock and (qmlp interface) /joint_states with what the bridge's last
+status says it published (`published_counts`, `short_topics`; both in `SimResult.bag_counts` and
+`--json`'s `bag_counts`). Fewer in the bag (the recorder missed messages that DDS did not repair before
+the bridge exited) fails the run with one line that names each topic's counts; more (another publisher on
+that topic in the domain) does not.
+
 A part that dies (policy node, recorder) is a failure: by default the launcher stops the
 rest at once (the recorder still finishes its bag) and the run is not ok. Every failure says
 why, in one line (`SimResult.failures`, and per part in `SimResult.reasons`): a part that
@@ -122,11 +129,16 @@ class SimResult:
     reasons: dict[str, str] = field(default_factory=dict)
     """per part that exited with an error: why, in its own words (its log's last meaningful line, or the
     recorder's status); parts killed by a signal have none"""
+    bag_counts: dict[str, dict[str, int]] = field(default_factory=dict)
+    """per per-step topic checked (published_counts): {"published": n, "recorded": m}, the bridge's count and the
+    finished bag's; empty where nothing was compared (no bag, a recorder that did not finish it, a bridge whose
+    last status never came)"""
 
     def to_dict(self) -> dict:
         return {"ok": self.ok, "episodes": self.episodes, "steps_per_s": self.steps_per_s,
                 "policy_status": self.policy_status, "bridge_status": self.bridge_status, "bag": self.bag,
-                "failures": self.failures, "faults": self.faults, "reasons": self.reasons, "logs": self.logs}
+                "failures": self.failures, "faults": self.faults, "reasons": self.reasons, "logs": self.logs,
+                "bag_counts": self.bag_counts}
 
 
 def default_bag_dir(env: str, policy: str, root: str = "bags") -> str:
@@ -255,6 +267,36 @@ class Monitor:
         self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
+
+
+def published_counts(bridge_status: dict) -> dict[str, int]:
+    """How many messages of each per-step topic the bridge published, from its last status: one /qmlp/step per
+    env step; /clock (and, in the qmlp interface, /joint_states) per step and per reset, and each episode begins
+    with a reset (`episode` is the index of the last one begun, from 0; -1 before the first). {} for a status
+    that is not the bridge's last (state neither `done` nor `stopped`): its counts may have grown since."""
+    if bridge_status.get("state") not in ("done", "stopped") or "steps" not in bridge_status:
+        return {}
+    steps, resets = int(bridge_status["steps"]), int(bridge_status.get("episode", -1)) + 1
+    out = {"/qmlp/step": steps, "/clock": steps + resets}  # sim_bridge.topics.STEP, CLOCK
+    if bridge_status.get("interface", "qmlp") == "qmlp":  # the robot interface drops states with drop_prob
+        out["/joint_states"] = steps + resets  # sim_bridge.topics.JOINT_STATES
+    return out
+
+
+def short_topics(published: dict[str, int], recorded: dict[str, int]) -> dict[str, dict[str, int]]:
+    """The topics of `published` whose `recorded` count is lower ({topic: {"published": n, "recorded": m}});
+    a topic the bag does not list is left out (a recorder told to record other topics)."""
+    return {t: {"published": n, "recorded": recorded[t]} for t, n in published.items()
+            if t in recorded and recorded[t] < n}
+
+
+def short_bag_line(bag: str, short: dict[str, dict[str, int]], bridge_log: str) -> str:
+    """The failure line of a bag that holds fewer per-step messages than the bridge published."""
+    counts = ", ".join(f"{t} {c['recorded']} of {c['published']}" for t, c in short.items())
+    return (f"bag {bag} is short of what the bridge published: {counts} messages (the recorder missed them and DDS "
+            f"did not repair them before the bridge exited, e.g. a recorder descheduled for seconds on a loaded "
+            f"machine: see the bridge's exit line in {bridge_log}); the bag is finished but incomplete: record the run "
+            f"again, with less load beside it")
 
 
 RECORDER_STOPPED = (3, 4)
@@ -481,6 +523,10 @@ class SimRun:
                 if name in self.procs:
                     self._codes[name] = _stop(self.procs[name], 20 if name == "recorder" else 10)
             time.sleep(0.2)  # let the monitor take the last latched status
+            deadline = time.monotonic() + 2.0  # a bridge that exited 0 sent its last status (the bag's check needs it)
+            while (self._codes.get("bridge") == 0 and not published_counts(self.monitor.bridge_status)
+                   and time.monotonic() < deadline):
+                time.sleep(0.05)
         finally:
             self.monitor.close()
 
@@ -519,8 +565,29 @@ class SimRun:
         episodes = [{k: v for k, v in e.items() if not k.startswith("_")} for e in self.episode_ends]
         if not failures and len(episodes) < cfg.bridge.episodes:
             failures.append(f"{len(episodes)} of {cfg.bridge.episodes} episodes reported")
+        bag_counts: dict[str, dict[str, int]] = {}
+        if cfg.bag and "recorder" in codes and "recorder" not in self.killed and codes["recorder"] in (0, -signal.SIGINT):
+            bag_counts, bag_failure = self._check_bag(cfg.bag, st)
+            if bag_failure:
+                failures.append(bag_failure)
         return SimResult(not failures, episodes, sps, self.monitor.policy_status, self.monitor.bridge_status,
-                         cfg.bag, failures, dict(self.logs), faults, dict(self.reasons))
+                         cfg.bag, failures, dict(self.logs), faults, dict(self.reasons), bag_counts)
+
+    def _check_bag(self, bag: str, bridge_status: dict) -> tuple[dict[str, dict[str, int]], str | None]:
+        """The finished bag's per-step counts against the bridge's (published_counts): ({topic: {published,
+        recorded}}, the failure line of a short or unreadable bag, or None)."""
+        from qmlp_ros.bag.reader import BagError, read_summary
+
+        published = published_counts(bridge_status)
+        if not published:
+            return {}, None
+        try:
+            recorded = read_summary(bag).counts()
+        except (BagError, OSError) as e:
+            return {}, f"bag {bag}: the recorder exited normally but its bag cannot be read: {e}"
+        counts = {t: {"published": n, "recorded": recorded[t]} for t, n in published.items() if t in recorded}
+        short = short_topics(published, recorded)
+        return counts, short_bag_line(bag, short, self.logs["bridge"]) if short else None
 
 
 def run_sim(cfg: SimConfig, *, on_episode=None, on_fault=None, meta: dict | None = None) -> SimResult:

@@ -9,6 +9,8 @@
   every message of every per-step topic, since the bridge and the policy node wait at exit until
   every reader has acknowledged everything (sim_bridge.ros_process.wait_until_acked). Every part
   runs with the project's Fast DDS profile (its 100 ms writer heartbeat makes that repair fast).
+- Recorder stalled until the bridge has given up waiting for it and exited: the bag is short, and
+  the launcher says so (the bag's per-step counts against the bridge's): the run fails.
 """
 
 from __future__ import annotations
@@ -140,3 +142,31 @@ def test_recorder_stalled_near_the_runs_end_still_records_every_message(closed_l
                 T.STEP: steps, T.ACTION: with_reset}
     assert {t: counts.get(t, 0) for t in expected} == expected, run.log_tails()
     assert run.result.bridge_status["steps"] == steps
+
+
+@pytest.mark.timeout(120)
+def test_recorder_stalled_past_the_bridges_exit_fails_the_run_as_a_short_bag(closed_loop, tmp_path):
+    """A recorder stopped (SIGSTOP) from the first step until the bridge has exited: the bridge waits for its
+    acknowledgements at most EXIT_ACK_S (8 s), then exits, and what the recorder missed is gone with its writers.
+    The recorder's own counts are as short as the bag's; only the bridge's count of steps tells: the launcher
+    compares them and fails the run, naming each short topic (before, such a run was ok)."""
+    steps = 400
+    loop = closed_loop.start(small_policy(tmp_path / "p.safetensors"), ENV, episodes=1, max_episode_steps=steps,
+                             check=False)
+    recorder, bridge = loop.pids["recorder"], loop.sim.procs["bridge"]
+    wait_for(lambda: any(e.get("event") == "start" for e in list(loop.sim.monitor.events)), 60,
+             interval=0.002, what="the first episode's start")
+    os.kill(recorder, signal.SIGSTOP)
+    try:
+        wait_for(lambda: bridge.poll() is not None, 60, what="the bridge's exit, its wait for the recorder given up")
+    finally:
+        os.kill(recorder, signal.SIGCONT)
+    run = loop.finish()
+    res = run.result
+    recorded = message_counts(run.bag)  # the bag is finished, and short
+    assert res.bridge_status["steps"] == steps and recorded[T.STEP] < steps, (recorded, run.log_tails())
+    assert res.bag_counts[T.STEP] == {"published": steps, "recorded": recorded[T.STEP]}
+    assert res.bag_counts[T.CLOCK] == {"published": steps + 1, "recorded": recorded[T.CLOCK]}
+    assert not res.ok
+    (line,) = [f for f in res.failures if f.startswith(f"bag {run.bag} is short of what the bridge published: ")]
+    assert f"{T.STEP} {recorded[T.STEP]} of {steps}" in line and "record the run again" in line, line

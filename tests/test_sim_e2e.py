@@ -55,6 +55,11 @@ def test_sim_lockstep_bag_counts_returns_and_parity(ros_domain, tmp_path):
     assert counts[T.ACTION] == policy["actions"]
     assert counts[T.OBSERVATION] == policy["observations"]
     assert counts[T.CLOCK] == counts[T.JOINT_STATES] == counts[T.OBSERVATION]
+    # qmlp sim's own check of the bag against the bridge's counts: one step message per step, a clock tick and
+    # joint state per step and per reset (one per episode); equal, so the run is ok
+    assert res["bag_counts"] == {T.STEP: {"published": 300, "recorded": 300},
+                                 T.CLOCK: {"published": 302, "recorded": 302},
+                                 T.JOINT_STATES: {"published": 302, "recorded": 302}}
     n_decoded = sum(1 for _ in iter_messages(bag, topics=[T.STEP]))
     assert n_decoded == 300
 
