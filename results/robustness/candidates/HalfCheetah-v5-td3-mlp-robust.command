@@ -1,1 +1,1 @@
-./qmlp train --env HalfCheetah-v5 --algo td3 --actor mlp --steps 300000 --obs-history 3 --privileged-critic --obs-latency-steps 0 2 --action-latency-steps 0 1 --mass-scale 0.8 1.2 --friction-scale 0.8 1.2 --seeds 0 --preset paper --out runs/robust   # seed 0
+./qmlp train --env HalfCheetah-v5 --algo td3 --actor mlp --steps 300000 --obs-history 3 --privileged-critic --obs-latency-steps 0 2 --action-latency-steps 0 1 --mass-scale 0.8 1.2 --friction-scale 0.8 1.2 --seeds 1-2 --preset paper --out runs/robust-s12   # seed 1
