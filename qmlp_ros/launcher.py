@@ -284,10 +284,11 @@ def published_counts(bridge_status: dict) -> dict[str, int]:
 
 
 def short_topics(published: dict[str, int], recorded: dict[str, int]) -> dict[str, dict[str, int]]:
-    """The topics of `published` whose `recorded` count is lower ({topic: {"published": n, "recorded": m}});
-    a topic the bag does not list is left out (a recorder told to record other topics)."""
-    return {t: {"published": n, "recorded": recorded[t]} for t, n in published.items()
-            if t in recorded and recorded[t] < n}
+    """The topics of `published` whose `recorded` count is lower ({topic: {"published": n, "recorded": m}}).
+    `qmlp sim`'s recorder records every topic, so one the bag does not list was recorded 0 times (a recorder
+    stopped from the first step on: the worst short bag, not a topic left out)."""
+    return {t: {"published": n, "recorded": recorded.get(t, 0)} for t, n in published.items()
+            if recorded.get(t, 0) < n}
 
 
 def short_bag_line(bag: str, short: dict[str, dict[str, int]], bridge_log: str) -> str:
@@ -585,7 +586,7 @@ class SimRun:
             recorded = read_summary(bag).counts()
         except (BagError, OSError) as e:
             return {}, f"bag {bag}: the recorder exited normally but its bag cannot be read: {e}"
-        counts = {t: {"published": n, "recorded": recorded[t]} for t, n in published.items() if t in recorded}
+        counts = {t: {"published": n, "recorded": recorded.get(t, 0)} for t, n in published.items()}
         short = short_topics(published, recorded)
         return counts, short_bag_line(bag, short, self.logs["bridge"]) if short else None
 

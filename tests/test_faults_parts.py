@@ -164,6 +164,7 @@ def test_recorder_stalled_past_the_bridges_exit_fails_the_run_as_a_short_bag(clo
     run = loop.finish()
     res = run.result
     recorded = message_counts(run.bag)  # the bag is finished, and short
+    recorded = {t: recorded.get(t, 0) for t in (T.STEP, T.CLOCK)}  # a topic with no message is not listed
     assert res.bridge_status["steps"] == steps and recorded[T.STEP] < steps, (recorded, run.log_tails())
     assert res.bag_counts[T.STEP] == {"published": steps, "recorded": recorded[T.STEP]}
     assert res.bag_counts[T.CLOCK] == {"published": steps + 1, "recorded": recorded[T.CLOCK]}

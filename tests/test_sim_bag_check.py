@@ -30,12 +30,15 @@ def test_published_counts_nothing_from_a_status_that_is_not_the_last():
     assert published_counts({}) == {}
 
 
-def test_short_topics_only_fewer_counts_and_only_topics_the_bag_lists():
+def test_short_topics_only_fewer_counts_and_a_topic_the_bag_lacks_is_none_recorded():
     published = {T.STEP: 300, T.CLOCK: 302, T.JOINT_STATES: 302}
     assert short_topics(published, {T.STEP: 300, T.CLOCK: 302, T.JOINT_STATES: 302}) == {}
     # more than published: another publisher on that topic in the domain, not a lost tail
     assert short_topics(published, {T.STEP: 300, T.CLOCK: 310, T.JOINT_STATES: 302}) == {}
-    assert short_topics(published, {T.STEP: 270, T.CLOCK: 302}) == {T.STEP: {"published": 300, "recorded": 270}}
+    assert short_topics(published, {T.STEP: 270, T.CLOCK: 302, T.JOINT_STATES: 302}) == {
+        T.STEP: {"published": 300, "recorded": 270}}
+    # qmlp sim records every topic: one the bag does not list got nothing (a recorder stopped from the start)
+    assert short_topics(published, {T.CLOCK: 302, T.JOINT_STATES: 302}) == {T.STEP: {"published": 300, "recorded": 0}}
     assert short_topics(published, {T.STEP: 0, T.CLOCK: 301, T.JOINT_STATES: 302}) == {
         T.STEP: {"published": 300, "recorded": 0}, T.CLOCK: {"published": 302, "recorded": 301}}
 
