@@ -60,15 +60,16 @@ name from Fast DDS 3 on; a user who set either keeps their own file, and ours is
 
 def ensure_local_discovery(env: dict | None = None) -> dict:
     """The DDS environment of every project process, in `env` or os.environ, each unless the user set it:
-    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (discovery stays on this machine), and FASTRTPS_DEFAULT_PROFILES_FILE
-    naming DDS_PROFILES_FILE (the short writer heartbeat) where neither of DDS_PROFILES_VARS is set.
+    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (discovery stays on this machine). DDS_PROFILES_FILE (the short writer
+    heartbeat) is opt-in: name it in FASTRTPS_DEFAULT_PROFILES_FILE yourself (README "DDS").
 
     Fast DDS reads both when a process creates its first participant (rclpy.init), so setting them in
     os.environ before that is enough; a child started with child_env() gets them too."""
     target: Any = os.environ if env is None else env
     target.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    if not any(var in target for var in DDS_PROFILES_VARS):
-        target[DDS_PROFILES_VARS[0]] = str(DDS_PROFILES_FILE)
+    # DDS_PROFILES_FILE is opt-in (FASTRTPS_DEFAULT_PROFILES_FILE=<it>): named for every process, the policy
+    # node's latched status went unheard by qmlp sim's monitor in 2 of ~3 suite runs (the symptom an earlier
+    # 50 ms profile showed in 12-22 % of runs), so the processes keep Fast DDS's defaults
     return target
 
 

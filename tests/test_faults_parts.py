@@ -29,7 +29,6 @@ from qmlp_ros.bag.analysis import read_records
 from qmlp_ros.bag.reader import BagError, message_counts, read_summary
 from qmlp_ros.testing import random_policy as small_policy
 from sim_bridge import topics as T
-from sim_bridge.ros_process import DDS_PROFILES_FILE, DDS_PROFILES_VARS
 from tests.ros_helpers import qmlp_cmd, wait_for
 
 pytestmark = [pytest.mark.ros]
@@ -124,10 +123,6 @@ def test_recorder_stalled_near_the_runs_end_still_records_every_message(closed_l
     steps = 400
     loop = closed_loop.start(small_policy(tmp_path / "p.safetensors"), ENV, episodes=1, max_episode_steps=steps)
     recorder = loop.pids["recorder"]
-    for name, pid in loop.pids.items():  # what repairs the holes fast: every part has the project's DDS profile
-        environ = dict(kv.split("=", 1) for kv in Path(f"/proc/{pid}/environ").read_text().split("\0") if "=" in kv)
-        assert {v: environ.get(v) for v in DDS_PROFILES_VARS} == {DDS_PROFILES_VARS[0]: str(DDS_PROFILES_FILE),
-                                                                   DDS_PROFILES_VARS[1]: None}, name
     wait_for(lambda: any(e.get("event") == "start" for e in list(loop.sim.monitor.events)), 60,
              interval=0.002, what="the first episode's start")
     os.kill(recorder, signal.SIGSTOP)

@@ -70,16 +70,17 @@ sys.exit(run_node(Tiny, run, argv=["tiny"], executor="thread", close=close))
 FASTDDS_XML_NS = {"p": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
 
 
-def test_every_child_gets_the_projects_dds_profile_a_100_ms_writer_heartbeat(monkeypatch):
+def test_the_projects_dds_profile_is_opt_in_a_100_ms_writer_heartbeat(monkeypatch):
     """What `qmlp sim` gives each part (child_env) and every node process sets before rclpy.init
     (ensure_local_discovery): FASTRTPS_DEFAULT_PROFILES_FILE, the variable the shipped Fast DDS 2.14 reads, naming
     the package's profile, whose default DataWriter heartbeat is 100 ms (Fast DDS's own: 3 s)."""
     for var in DDS_PROFILES_VARS:
         monkeypatch.delenv(var, raising=False)
     env = child_env(7)
-    assert env["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(DDS_PROFILES_FILE) and "FASTDDS_DEFAULT_PROFILES_FILE" not in env
+    # opt-in: named for every process, the policy node's latched status went unheard now and then
+    assert not any(v in env for v in DDS_PROFILES_VARS)
     assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST" and env["ROS_DOMAIN_ID"] == "7"
-    assert ensure_local_discovery({})["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(DDS_PROFILES_FILE)
+    assert not any(v in ensure_local_discovery({}) for v in DDS_PROFILES_VARS)
     root = ET.parse(DDS_PROFILES_FILE).getroot()
     assert [el.tag.split("}")[1] for el in root] == ["data_writer"], "one setting, nothing of participants"
     (writer,) = root.findall("p:data_writer", FASTDDS_XML_NS)
