@@ -1,8 +1,8 @@
 """ROS process plumbing, in one place: how every node process of the project starts, waits and stops.
 
 - The process environment: `ensure_local_discovery`, `child_env`, `PARENT_PID_VAR` (DDS stays
-  on this machine, with the project's Fast DDS profile `DDS_PROFILES_FILE`: a 100 ms writer heartbeat;
-  a part started by `qmlp sim` knows its launcher and does not outlive it).
+  on this machine; a part started by `qmlp sim` knows its launcher and does not outlive it;
+  `DDS_PROFILES_FILE`, a 100 ms writer heartbeat, is opt-in).
 - `run_node()`: the one `main` of every node process (the bridge, the policy node, the
   recorder, the test responder). See its docstring for the order of start and stop.
 - `Pump`: a wait set over a few subscriptions, the fast path of the bridge's, the policy
@@ -61,15 +61,13 @@ name from Fast DDS 3 on; a user who set either keeps their own file, and ours is
 def ensure_local_discovery(env: dict | None = None) -> dict:
     """The DDS environment of every project process, in `env` or os.environ, each unless the user set it:
     ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (discovery stays on this machine). DDS_PROFILES_FILE (the short writer
-    heartbeat) is opt-in: name it in FASTRTPS_DEFAULT_PROFILES_FILE yourself (README "DDS").
+    heartbeat) is opt-in: name it in FASTRTPS_DEFAULT_PROFILES_FILE yourself (README "DDS"): named for every
+    process, the policy node's latched status went unheard by qmlp sim's monitor in 2 of ~3 suite runs.
 
-    Fast DDS reads both when a process creates its first participant (rclpy.init), so setting them in
-    os.environ before that is enough; a child started with child_env() gets them too."""
+    Fast DDS reads the environment when a process creates its first participant (rclpy.init), so setting it in
+    os.environ before that is enough; a child started with child_env() gets it too."""
     target: Any = os.environ if env is None else env
     target.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    # DDS_PROFILES_FILE is opt-in (FASTRTPS_DEFAULT_PROFILES_FILE=<it>): named for every process, the policy
-    # node's latched status went unheard by qmlp sim's monitor in 2 of ~3 suite runs (the symptom an earlier
-    # 50 ms profile showed in 12-22 % of runs), so the processes keep Fast DDS's defaults
     return target
 
 
@@ -243,7 +241,7 @@ def wait_until_acked(publishers: Iterable[Any], timeout_s: float = EXIT_ACK_S) -
     Why at exit, and why this long: a reliable reader that misses one message (a descheduled
     recorder whose shared-memory queue was full) holds every later message of that topic back until
     the writer repairs the hole, and a Fast DDS writer repairs it only once it has sent a heartbeat
-    (periodic: every 3 s by default, 100 ms in the project's processes (DDS_PROFILES_FILE); or now and
+    (periodic: every 3 s by default, 100 ms with the opt-in DDS_PROFILES_FILE; or now and
     then piggybacked on its data); a reader acknowledges only in answer to one, so even a wait with
     nothing to repair lasts up to one heartbeat period (0.6-3.0 s, median 1.8 s, per `qmlp sim` run at
     3 s; ~0.1 s at 100 ms). A process that exits

@@ -33,8 +33,10 @@ def save_checkpoint(run_dir: Path, state: dict, step: int) -> Path:
 
 def checkpoint_step(run_dir: Path) -> int | None:
     """The step of a run's newest complete checkpoint, or None if it has none yet (read from the pointer alone)."""
+    from .storage import checkpoint_step as pointer_step
+
     ptr = run_dir / "checkpoint" / "latest.json"
-    return int(json.loads(ptr.read_text())["step"]) if ptr.is_file() else None
+    return pointer_step(ptr.read_text() if ptr.is_file() else None)
 
 
 def load_checkpoint(run_dir: Path) -> dict | None:
