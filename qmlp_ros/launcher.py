@@ -6,8 +6,8 @@ The launcher follows the run through its own small node (episode events, policy 
 waits for the bridge to finish its episodes, then stops the policy node and the recorder
 with SIGINT (recorder last, so the bag holds everything) and prints the summary. The bridge
 and the policy node each exit only once every reader has acknowledged what they published (at
-most 8 s, sim_bridge.ros_process.wait_until_acked; ~0.1 s with the 100 ms writer heartbeat of the
-project's Fast DDS profile, which every part gets: sim_bridge.ros_process.ensure_local_discovery): a
+most 8 s, sim_bridge.ros_process.wait_until_acked; 0.6-3 s at Fast DDS's default heartbeat, ~0.1 s
+with the opt-in 100 ms profile sim_bridge.ros_process.DDS_PROFILES_FILE): a
 recorder that missed a message gets it repaired, where a writer gone first cost the bag that topic's tail.
 Ctrl-C does the same early.
 

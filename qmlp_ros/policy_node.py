@@ -65,8 +65,8 @@ counted (policy_status) and logged at most once per log_throttle_s.
 Exit (SIGINT/SIGTERM): the last status, then a wait of at most sim_bridge.ros_process.EXIT_ACK_S
 (8 s) until every reader has acknowledged every action and status, so that a recorder that
 missed one still gets it and the rest of /qmlp/action (ros_process.wait_until_acked); the robot
-interface does the same for its commands. With the project's 100 ms writer heartbeat
-(ros_process.DDS_PROFILES_FILE) that takes ~0.1 s.
+interface does the same for its commands. With the opt-in 100 ms writer heartbeat
+(ros_process.DDS_PROFILES_FILE) that takes ~0.1 s, 0.6-3 s without.
 """
 
 from __future__ import annotations

@@ -99,9 +99,9 @@ messages between DDS and it, steps the core and publishes.
   ros_process.EXIT_ACK_S (8 s) until every reader has acknowledged every message of every topic:
   a recorder that missed a message (descheduled, its queue full) holds the rest of that topic
   back until this writer repairs the hole after its next heartbeat, and a bridge that exited
-  first lost the recording's tail (ros_process.wait_until_acked). The project's Fast DDS profile
-  (ros_process.DDS_PROFILES_FILE) makes that heartbeat 100 ms (Fast DDS's default: 3 s), so the
-  wait takes ~0.1 s; the bridge logs how long it took.
+  first lost the recording's tail (ros_process.wait_until_acked). With Fast DDS's default 3 s
+  heartbeat the wait takes 0.6-3 s; the opt-in profile ros_process.DDS_PROFILES_FILE (100 ms) makes
+  it ~0.1 s; the bridge logs how long it took.
 
 ## Parameters (all changeable at runtime unless marked; a bad value is refused with the reason)
 <!-- params:begin (written from sim_bridge/params.py by `python -m sim_bridge.params`; tests/test_core_params.py keeps it equal) -->
