@@ -173,19 +173,27 @@ def test_clock_monotonic_across_resets_services_and_parameters(procs, client):
     # pause: the clock stops; step_once advances exactly pause_step_count steps
     assert call(me, SetBool, T.SRV_PAUSE, SetBool.Request(data=True)).success
     me.spin_until(lambda: me.status.get("state") == "paused", 5, "paused status")
+    # Where the bridge stopped, by its own word. A step whose action came before the pause still goes
+    # out after the reply and the paused status (node.run: "under way"; 62 of 100 pauses in a loaded run),
+    # and its /qmlp/step may arrive after any wait here, so steps are told apart by sim time, not counted
+    # as they arrive. A status from a later period (STATUS_PERIOD_S = 1 s apart) comes after that step.
+    paused_at = me.status["elapsed_s"]
+    me.spin_until(lambda: me.status["elapsed_s"] >= paused_at + 0.5, 5, "a status from after the pause")
+    stop = me.status
+    stop_ns = round(stop["sim_time"] * 1e9)
 
-    def quiet():  # a full second without a step: a loaded machine may deliver the last ones late
-        k = len(me.steps)
-        me.pump(1.0)
-        return len(me.steps) == k
+    def made():  # (stamp, episode, step) of the steps past the stop
+        return [(ns, int(s[3]), int(s[4])) for ns, s in zip(me.step_stamps, me.steps, strict=True) if ns > stop_ns]
 
-    wait_for(quiet, 10, what="the steps to stop")
-    n = len(me.steps)
     r = call(me, Trigger, T.SRV_STEP, Trigger.Request())
     assert r.success and "3 step" in r.message
-    me.spin_until(lambda: len(me.steps) >= n + 3, 5, "three steps")
-    me.pump(1.0)
-    assert len(me.steps) == n + 3, [tuple(s[3:6]) for s in me.steps[n - 3:]]
+    me.spin_until(lambda: len(made()) >= 3 and me.status["steps"] >= stop["steps"] + 3, 5, "three steps")
+    end = time.monotonic() + 1.0  # a full second more (pump returns at the first message): no 4th
+    while (left := end - time.monotonic()) > 0:
+        me.pump(left)
+    # the first is the next tick (or the one after, where a reset took that: an episode ended at the stop)
+    assert len(made()) == 3 and made()[0][0] - stop_ns in (DT_NS, 2 * DT_NS), (stop, made())
+    assert me.status["steps"] == stop["steps"] + 3, (stop, me.status)
     # reset mid-episode with a chosen seed: (paused, so that no episode ends meanwhile) set
     # `seed`, call reset, resume
     params = AsyncParameterClient(me, "sim_bridge")
