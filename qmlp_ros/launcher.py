@@ -9,7 +9,9 @@ and the policy node each exit only once every reader has acknowledged what they 
 most 8 s, sim_bridge.ros_process.wait_until_acked; 0.6-3 s at Fast DDS's default heartbeat, ~0.1 s
 with the opt-in 100 ms profile sim_bridge.ros_process.DDS_PROFILES_FILE): a
 recorder that missed a message gets it repaired, where a writer gone first cost the bag that topic's tail.
-Ctrl-C does the same early.
+The two waits overlap: once the bridge's status says "done" (its episodes are over and nothing but its
+exit wait is left), the policy node is stopped at once, not after the bridge has exited; the recorder
+is stopped once both have exited. Ctrl-C stops the parts one after another, bridge first.
 
 A short bag is a failure too: once the recorder has finished the bag, the launcher compares the bag's
 message counts of /qmlp/step, /clock and (qmlp interface) /joint_states with what the bridge's last
@@ -349,9 +351,12 @@ def _raise_terminated(signum, _frame) -> None:
     raise Terminated(signal.Signals(signum).name)
 
 
-def _stop(p: subprocess.Popen, timeout: float) -> int:
+def _stop(p: subprocess.Popen, timeout: float, signal_first: bool = True) -> int:
+    """SIGINT `p` (not when `signal_first` is False: it ends on its own, or was signalled already), wait up to
+    `timeout` s for it to exit, then SIGKILL it; returns its exit status."""
     if p.poll() is None:
-        os.kill(p.pid, signal.SIGINT)
+        if signal_first:
+            os.kill(p.pid, signal.SIGINT)
         try:
             p.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
@@ -482,7 +487,7 @@ class SimRun:
             old_handlers = {s: signal.signal(s, _raise_terminated) for s in (signal.SIGTERM, signal.SIGHUP)}
         try:
             bridge = self.procs["bridge"]
-            while bridge.poll() is None:
+            while bridge.poll() is None and not self._bridge_finishing():
                 for name, p in self.procs.items():
                     if name in ("bridge", *self.killed, *self._reported) or p.poll() is None:
                         continue
@@ -520,9 +525,16 @@ class SimRun:
             return
         self._codes = {}
         try:
+            finishing = self._bridge_finishing() and not (self.failures or self._interrupted)
+            signalled = set()
+            if finishing and "policy_node" in self.procs and self.procs["policy_node"].poll() is None:
+                os.kill(self.procs["policy_node"].pid, signal.SIGINT)  # its exit wait overlaps the bridge's
+                signalled.add("policy_node")
             for name in ("bridge", "policy_node", "recorder"):
                 if name in self.procs:
-                    self._codes[name] = _stop(self.procs[name], 20 if name == "recorder" else 10)
+                    ends_itself = name == "bridge" and finishing  # in its exit wait (<= EXIT_ACK_S): not cut short
+                    self._codes[name] = _stop(self.procs[name], 20 if name == "recorder" else 10,
+                                              signal_first=not (ends_itself or name in signalled))
             time.sleep(0.2)  # let the monitor take the last latched status
             deadline = time.monotonic() + 2.0  # a bridge that exited 0 sent its last status (the bag's check needs it)
             while (self._codes.get("bridge") == 0 and not published_counts(self.monitor.bridge_status)
@@ -530,6 +542,11 @@ class SimRun:
                 time.sleep(0.05)
         finally:
             self.monitor.close()
+
+    def _bridge_finishing(self) -> bool:
+        """The bridge is still running but its status says "done": its episodes are over, only its exit wait
+        (sim_bridge.node.BridgeNode.finish: every reader's acknowledgement, at most EXIT_ACK_S) is left."""
+        return self.procs["bridge"].poll() is None and self.monitor.bridge_status.get("state") == "done"
 
     def exit_line(self, name: str, code: int | None, early: bool = True) -> str:
         """The one line that says a part stopped, and why (module docstring); notes the why in `reasons`."""
