@@ -29,5 +29,7 @@ def procs(ros_domain, tmp_path):  # noqa: F811 - the fixture imported above
     try:
         yield Starter()
     finally:
+        for p in reversed(started):  # all at once: each one's exit wait (every reader's ack, up to 3 s) overlaps
+            p.interrupt()
         for p in reversed(started):
             p.stop()

@@ -27,6 +27,7 @@ class Proc:
         self.p = subprocess.Popen(args, env=child_env(domain_id, PYTHONUNBUFFERED="1", **env),
                                   stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
         self.pid = self.p.pid
+        self._interrupted = False
 
     def alive(self) -> bool:
         return self.p.poll() is None
@@ -38,10 +39,16 @@ class Proc:
     def wait(self, timeout: float) -> int:
         return self.p.wait(timeout=timeout)
 
+    def interrupt(self) -> None:
+        """SIGINT it once (a second SIGINT is not sent by stop()): processes stopped together exit together."""
+        if self.alive() and not self._interrupted:
+            os.kill(self.pid, signal.SIGINT)
+            self._interrupted = True
+
     def stop(self, timeout: float = 10.0) -> int | None:
         try:
             if self.alive():
-                os.kill(self.pid, signal.SIGINT)
+                self.interrupt()
                 try:
                     self.p.wait(timeout=timeout)
                 except subprocess.TimeoutExpired:
