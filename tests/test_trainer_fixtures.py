@@ -2,7 +2,7 @@
 
 tests/fixtures/trainer/make.sh made them with the two trainers of commit 76a9409 (the
 single-seed Trainer of training/loop.py and the seed-batched BatchedTrainer of
-training/batched.py), on this kind of machine with 1 torch thread. `qmlp train` today must:
+training/batched.py), with 1 torch thread. `qmlp train` today must:
 
 - write the same run for the same command: config.json byte for byte; progress.csv with the
   same header and, in every row, the same text in every deterministic cell (step, returns,
@@ -14,8 +14,14 @@ training/batched.py), on this kind of machine with 1 torch thread. `qmlp train` 
   change continue under it.
 
 The cells are compared as text (`csv` strings, not floats), so a change in the last printed
-digit fails. The numbers depend on the floating-point results of this machine's torch CPU
-build; on another CPU the fixtures may need remaking (make.sh), not the trainer changing.
+digit fails. The numbers depend on the floating-point results of the machine's torch and
+numpy builds: the same code prints other last digits on a CPU without AVX-512 (e.g. step 800's
+eval_std_return 74.8106 on Sapphire Rapids, 74.8107 on an AMD EPYC with AVX2). So there is one
+set of fixtures per CPU kind (`cpu_kind()`: torch's CPU capability and numpy's AVX-512F), each
+made by make.sh with the old code on a machine of that kind (its made-on.json says which), and
+the tests read the set of the machine they run on. On a kind with no set they skip, naming the
+make.sh command that makes one: a set made with today's trainer would prove nothing, so the
+set must come from commit 76a9409, not from the trainer under test.
 """
 
 from __future__ import annotations
@@ -27,10 +33,27 @@ import struct
 from pathlib import Path
 
 import pytest
+import torch
+from numpy._core._multiarray_umath import __cpu_features__
 
 from qmlp_ros.cli.main import main
 
-FIXTURES = Path(__file__).resolve().parent / "fixtures" / "trainer"
+
+def cpu_kind() -> str:
+    """The CPU kind the runs' last digits depend on, which names its fixture set: torch's CPU
+    capability (the vector width of its kernels) and whether numpy has AVX-512F (its SIMD loops,
+    the env's math). make.sh asks this function where to write. numpy's part is a precaution: only
+    torch's was seen to change the digits (both differ between the two machines the sets come from)."""
+    # __cpu_features__ is what numpy.show_runtime() reads: numpy has no public API for it
+    numpy = "numpy-avx512f" if __cpu_features__["AVX512F"] else "numpy-no-avx512f"
+    return f"torch-{torch.backends.cpu.get_cpu_capability().lower()}.{numpy}"
+
+
+FIXTURES = Path(__file__).resolve().parent / "fixtures" / "trainer" / cpu_kind()
+"""the fixture set of this machine's kind"""
+MAKE = "git worktree add /tmp/wt-76a9409 76a9409 && tests/fixtures/trainer/make.sh /tmp/wt-76a9409"
+pytestmark = pytest.mark.skipif(
+    not FIXTURES.is_dir(), reason=f"no trainer fixtures for this CPU kind, {cpu_kind()}: {MAKE} makes them")
 TINY = ["--env", "Pendulum-v1", "--actor", "qmlp", "--start-steps", "200", "--batch-size", "32", "--hidden", "32",
         "--critic-hidden", "64", "--eval-every", "100", "--eval-episodes", "2", "--checkpoint-every", "400",
         "--buffer-size", "10000"]
