@@ -67,10 +67,12 @@ def test_without_the_robust_policies_the_rows_and_verdict_say_pending(tmp_path):
 @pytest.mark.timeout(600)
 def test_the_generator_runs_through_the_loop_on_the_shipped_policies(ros_domain, tmp_path):
     """The real thing, cut short: one level per kind, one 40-step episode per cell, on every shipped policy
-    of the four (the nominal ones at least; the robust ones once they are shipped)."""
-    have = rr.shipped()
+    of the four (the nominal ones at least; the robust ones once they are shipped). Not the candidates
+    (--no-candidates): the same code path on other files, which doubled the test's time."""
+    have = rr.shipped(candidates=None)
     assert SHIPPED_DIR / "HalfCheetah-v5-td3-qmlp.safetensors" in have
-    assert rr.main(["--episodes", "1", "--levels", "1", "--max-episode-steps", "40", "--out", str(tmp_path / "R.md"),
+    assert rr.main(["--no-candidates", "--episodes", "1", "--levels", "1", "--max-episode-steps", "40",
+                    "--out", str(tmp_path / "R.md"),
                     "--json", str(tmp_path / "ros.json"), "--plots", str(tmp_path / "plots"),
                     "--bags", str(tmp_path / "bags"), "--lock", ""]) == 0
     text = (tmp_path / "R.md").read_text()
