@@ -4,6 +4,10 @@ Every node gets its own --temp-dir (so its workers' scratch directories, `qmlp-s
 are its own), CPUs and ports, and advertises LOOPBACK. A node is stopped, or killed, by the
 PIDs of its own process tree (the `ray start` process and its descendants, read from /proc),
 never with Ray's own stop command, which ends every Ray process on the machine.
+
+A cluster has token authentication (Ray's default for every cluster from 2.61, opt-in before) with a
+random token of its own: every node and every driver a test starts gets it in RAY_AUTH_TOKEN
+(`RayCluster.env`), so nothing reads or writes the user's ~/.ray/auth_token.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -27,6 +32,7 @@ too on Linux and is kept, so every connection within the cluster goes to this ad
 own servers listen on all interfaces whatever the address: it has no option for that.)"""
 RAY = str(Path(sys.executable).with_name("ray"))
 ENV = {"RAY_USAGE_STATS_ENABLED": "0"}
+"""what every Ray process a test starts adds to its environment (RayCluster.env: this and the cluster's token)"""
 
 
 def free_port() -> int:
@@ -69,7 +75,7 @@ def alive(entry: tuple[int, str]) -> bool:
 class RayNode:
     """One `ray start --block` child: the head (no `head_address`) or a node joining it."""
 
-    def __init__(self, name: str, root: Path, *, cpus: int, head_address: str | None = None,
+    def __init__(self, name: str, root: Path, *, cpus: int, env: dict[str, str], head_address: str | None = None,
                  resources: dict | None = None) -> None:
         self.name, self.temp_dir = name, root / name
         self.temp_dir.mkdir(parents=True)
@@ -88,7 +94,7 @@ class RayNode:
             args.append(f"--address={head_address}")
         with open(self.log_path, "ab") as log:
             self.proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                         env={**os.environ, **ENV})
+                                         env={**os.environ, **env})
 
     @property
     def scratch(self) -> Path:
@@ -138,13 +144,23 @@ class RayCluster:
     def __init__(self) -> None:
         self.root = Path(tempfile.mkdtemp(prefix="qr-", dir="/tmp"))
         self.nodes: list[RayNode] = []
+        self.token = secrets.token_hex(32)
+        """the cluster's authentication token, held only by the environments of its nodes and drivers"""
+
+    @property
+    def env(self) -> dict[str, str]:
+        """What a node or a driver of this cluster adds to its environment: ENV and the cluster's token.
+        RAY_AUTH_MODE=token asks older Ray (before 2.61) for authentication too; RAY_AUTH_TOKEN comes before
+        RAY_AUTH_TOKEN_PATH and ~/.ray/auth_token, so a token the user has elsewhere is not used."""
+        return {**ENV, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": self.token}
 
     @property
     def head(self) -> RayNode:
         return self.nodes[0]
 
     def add(self, name: str, cpus: int = 1, **kw) -> RayNode:
-        node = RayNode(name, self.root, cpus=cpus, head_address=self.head.address if self.nodes else None, **kw)
+        node = RayNode(name, self.root, cpus=cpus, env=self.env, head_address=self.head.address if self.nodes else None,
+                       **kw)
         self.nodes.append(node)
         node.wait_started()
         return node

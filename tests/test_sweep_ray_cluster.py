@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import secrets
 import signal
 import subprocess
 import sys
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.ray_cluster import ENV, LOOPBACK, RayCluster
+from tests.ray_cluster import LOOPBACK, RayCluster
 from tests.train_helpers import progress_table
 from training.progress import read_progress
 
@@ -59,12 +60,15 @@ def children():
                 proc.wait(timeout=20)
 
 
-def qmlp(children: list, *args: str, log: Path) -> subprocess.Popen:
+def qmlp(children: list, *args: str, log: Path, env: dict[str, str | None]) -> subprocess.Popen:
+    """`python -m qmlp_ros ARGS` as a child of the test, its output to `log`; `env` added to the environment
+    (a cluster's RayCluster.env: its token), a None value removing the variable."""
+    environ = {k: v for k, v in {**os.environ, **env}.items() if v is not None}
     with open(log, "ab") as f:
         # SIGINT as a terminal's Ctrl-C gives it: a suite started in the background by a non-interactive shell
         # inherits SIGINT ignored, which Python then keeps ignoring
         proc = subprocess.Popen([sys.executable, "-m", "qmlp_ros", *args], stdout=f, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env={**os.environ, **ENV}, cwd=ROOT,
+                                stdin=subprocess.DEVNULL, env=environ, cwd=ROOT,
                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     children.append(proc)
     return proc
@@ -91,7 +95,7 @@ def synced_step(storage: Path, name: str) -> int | None:
 def test_sweep_on_two_nodes_keeps_every_run_in_the_storage_and_report_reads_it(cluster, children, tmp_path):
     storage = tmp_path / "storage"
     args = ("sweep", str(TINY), "--backend", "ray", "--address", cluster.head.address, "--storage", str(storage))
-    out = finish(qmlp(children, *args, log=tmp_path / "sweep.log"), tmp_path / "sweep.log", 180)
+    out = finish(qmlp(children, *args, log=tmp_path / "sweep.log", env=cluster.env), tmp_path / "sweep.log", 180)
     assert "2 of 2 runs finished" in out, out
     assert re.search(r"2 runs: 2 done, 0 failed, 0 retried; wall time \d+:\d\d:\d\d", out), out
     # one run on each node, each in its own node's scratch directory, on loopback
@@ -121,8 +125,34 @@ def test_sweep_on_two_nodes_keeps_every_run_in_the_storage_and_report_reads_it(c
     assert rep.returncode == 0, rep.stderr
     assert "| Pendulum-v1 | TD3 | Q-MLP | 1 | 3 | 400 |" in rep.stdout
     # the same command again: everything is done, nothing is submitted
-    again = finish(qmlp(children, *args, log=tmp_path / "again.log"), tmp_path / "again.log", 120)
+    again = finish(qmlp(children, *args, log=tmp_path / "again.log", env=cluster.env), tmp_path / "again.log", 120)
     assert "2 runs in" in again and "2 done, 0 to resume, 0 new" in again and "submitted" not in again
+
+
+@pytest.mark.parametrize("token", ["wrong", "missing"])
+def test_a_driver_without_the_clusters_token_is_refused_with_what_to_do(cluster, children, tmp_path, token):
+    """A driver with another token, or with none (no RAY_AUTH_TOKEN*, an empty home): exit 2 with one message
+    that says what the cluster expects, what the driver sent and how to fix it; nothing submitted or written."""
+    home = tmp_path / "home"
+    home.mkdir()
+    env: dict[str, str | None] = {**cluster.env, "HOME": str(home), "RAY_AUTH_TOKEN_PATH": None,
+                                  "RAY_AUTH_TOKEN": secrets.token_hex(32) if token == "wrong" else None}
+    storage = tmp_path / "storage"
+    log = tmp_path / "sweep.log"
+    proc = qmlp(children, "sweep", str(TINY), "--backend", "ray", "--address", cluster.head.address,
+                "--storage", str(storage), log=log, env=env)
+    out = finish(proc, log, 120)
+    assert proc.returncode == 2, out
+    assert f"the Ray cluster at {cluster.head.address} refused this driver" in out, out
+    assert "Expected: the cluster's authentication token" in out
+    sent = ("sent: the token in RAY_AUTH_TOKEN" if token == "wrong" else
+            f"sent: no token (RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH and {home}/.ray/auth_token are unset or absent)")
+    assert sent in out, out
+    assert "set RAY_AUTH_TOKEN to the token that `ray get-auth-token` prints on the head node" in out
+    assert "start every node with RAY_AUTH_MODE=disabled and set RAY_AUTH_MODE=disabled here too" in out
+    assert "Traceback" not in out and "submitted" not in out and cluster.token not in out, out
+    assert not storage.exists() or not any(storage.iterdir()), list(storage.rglob("*"))
+    assert not (home / ".ray").exists()  # a driver of an existing cluster makes no token of its own
 
 
 def test_a_run_whose_node_dies_resumes_from_its_last_synced_checkpoint(cluster, children, tmp_path):
@@ -136,7 +166,7 @@ def test_a_run_whose_node_dies_resumes_from_its_last_synced_checkpoint(cluster, 
     storage = tmp_path / "storage"
     log = tmp_path / "sweep.log"
     sweep = qmlp(children, "sweep", str(config), "--backend", "ray", "--address", cluster.head.address,
-                 "--storage", f"file://{storage}", "--max-retries", "2", log=log)
+                 "--storage", f"file://{storage}", "--max-retries", "2", log=log, env=cluster.env)
     # the run on the second node, once it has synced a checkpoint
     victim, end = None, time.monotonic() + 120
     while time.monotonic() < end and sweep.poll() is None:
@@ -184,7 +214,7 @@ def test_ctrl_c_on_the_driver_cancels_and_the_same_command_resumes(cluster, chil
     storage = tmp_path / "storage"
     args = ("sweep", str(config), "--backend", "ray", "--address", cluster.head.address, "--storage", str(storage))
     log = tmp_path / "sweep.log"
-    sweep = qmlp(children, *args, log=log)
+    sweep = qmlp(children, *args, log=log, env=cluster.env)
     end = time.monotonic() + 120
     while not any((synced_step(storage, n) or 0) >= 200 for n in RUNS):
         assert time.monotonic() < end and sweep.poll() is None, log.read_text()[-3000:]
@@ -196,7 +226,7 @@ def test_ctrl_c_on_the_driver_cancels_and_the_same_command_resumes(cluster, chil
     steps = {n: synced_step(storage, n) for n in RUNS}
     assert any(s is not None and s < CTRL_C_STEPS for s in steps.values()), steps
     again_log = tmp_path / "again.log"
-    again = finish(qmlp(children, *args, log=again_log), again_log, 240)
+    again = finish(qmlp(children, *args, log=again_log, env=cluster.env), again_log, 240)
     assert "2 of 2 runs finished" in again, again
     for name, step in steps.items():
         if step is not None and step < CTRL_C_STEPS:  # resumed from (at least) the checkpoint it had synced

@@ -4,6 +4,7 @@ instance (on a two-node cluster: tests/test_sweep_ray_cluster.py)."""
 from __future__ import annotations
 
 import json
+import secrets
 import shutil
 import subprocess
 import sys
@@ -147,8 +148,12 @@ def test_local_sweep_skips_finished_and_resumes_unfinished(tmp_path, capsys):
 
 
 @pytest.mark.timeout(240)
-def test_ray_backend_on_a_local_instance(tmp_path, capsys):
+def test_ray_backend_on_a_local_instance(tmp_path, capsys, monkeypatch):
     pytest.importorskip("ray")
+    # a token of the instance's own (its processes inherit the environment): with none, Ray would write one to
+    # the user's ~/.ray/auth_token (sweep_ray.connect)
+    monkeypatch.setenv("RAY_AUTH_MODE", "token")
+    monkeypatch.setenv("RAY_AUTH_TOKEN", secrets.token_hex(32))
     assert main(["sweep", str(TINY), "--out", str(tmp_path), "--backend", "ray", "--address", "local",
                  "--jobs", "2"]) == 0
     out = capsys.readouterr().out

@@ -200,17 +200,70 @@ def summary_table(states: list[RunState], storage: Storage, wall_s: float) -> st
     return "\n".join([*lines, f"{tail}; wall time {hms(wall_s)}; storage {storage.url()}"])
 
 
+class ClusterAuthError(ConnectionError):
+    """The Ray cluster refused the driver's authentication token, or its lack of one; the message says what to do."""
+
+
+def auth_disabled() -> bool:
+    """Whether this process has Ray's token authentication turned off (RAY_AUTH_MODE=disabled)."""
+    return os.environ.get("RAY_AUTH_MODE", "").lower() == "disabled"
+
+
+def token_source() -> str:
+    """The token this process offers a Ray cluster, named by where Ray takes it from (its order: RAY_AUTH_TOKEN,
+    the file RAY_AUTH_TOKEN_PATH names, ~/.ray/auth_token), for error messages; never the token itself."""
+    if auth_disabled():
+        return "no token (RAY_AUTH_MODE=disabled here)"
+    if os.environ.get("RAY_AUTH_TOKEN"):
+        return "the token in RAY_AUTH_TOKEN"
+    if path := os.environ.get("RAY_AUTH_TOKEN_PATH"):
+        return (f"the token in {path} (RAY_AUTH_TOKEN_PATH)" if os.path.isfile(path)
+                else f"no token: RAY_AUTH_TOKEN_PATH names {path}, which is not a file")
+    default = Path.home() / ".ray" / "auth_token"
+    return (f"the token in {default}" if default.is_file()
+            else f"no token (RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH and {default} are unset or absent)")
+
+
 def connect(address: str | None, jobs: int | None, runtime_env: dict | None) -> bool:
-    """ray.init for the sweep unless Ray is initialised already; True if it was initialised here."""
+    """ray.init for the sweep unless Ray is initialised already; True if it was initialised here.
+
+    Token authentication (Ray's default for every cluster from Ray 2.61): Ray itself sends the token of
+    RAY_AUTH_TOKEN, or of the file RAY_AUTH_TOKEN_PATH names, or of ~/.ray/auth_token; a cluster that refuses
+    it (none, a wrong one, or one sent to a cluster started with RAY_AUTH_MODE=disabled) raises ClusterAuthError,
+    which says which token was sent and how to give the right one. A local instance takes the same token, and
+    Ray writes a new ~/.ray/auth_token for it where there is none (a RAY_AUTH_TOKEN_PATH naming no file is a
+    ClusterAuthError too).
+    """
     import ray
 
     if ray.is_initialized():
         return False
-    if address in (None, "local"):
-        ray.init(num_cpus=jobs or os.cpu_count(), include_dashboard=False, log_to_driver=False,
-                 runtime_env=runtime_env)
-    else:
-        ray.init(address=address, log_to_driver=False, runtime_env=runtime_env)
+    # ray.exceptions.AuthenticationError is a ConnectionError; Ray from before token authentication has neither
+    refused = getattr(ray.exceptions, "AuthenticationError", ())
+    try:
+        if address in (None, "local"):
+            ray.init(num_cpus=jobs or os.cpu_count(), include_dashboard=False, log_to_driver=False,
+                     runtime_env=runtime_env)
+        else:
+            ray.init(address=address, log_to_driver=False, runtime_env=runtime_env)
+    except refused as e:
+        # Ray's own advice follows its reason; ours below replaces it (it also names RAY_AUTH_TOKEN)
+        said = " ".join(str(getattr(e, "message", e)).split(" To connect to a cluster with token")[0].split())
+        said = said.rstrip(".")
+        if address in (None, "local"):
+            raise ClusterAuthError(
+                f"a local Ray instance could not set up token authentication (Ray: {said}). Expected: a token in "
+                "RAY_AUTH_TOKEN or in the file RAY_AUTH_TOKEN_PATH names, or neither set (Ray then uses or makes "
+                f"~/.ray/auth_token); found: {token_source()}. To fix: point RAY_AUTH_TOKEN_PATH at a file holding "
+                "a token (`ray get-auth-token --generate` makes one) or unset it.") from None
+        unset = "unset RAY_AUTH_MODE here and " if auth_disabled() else ""
+        raise ClusterAuthError(
+            f"the Ray cluster at {address} refused this driver (Ray: {said}). Expected: the cluster's "
+            "authentication token (Ray's token authentication, the default for every cluster from Ray 2.61); "
+            f"sent: {token_source()}. To fix: {unset}set RAY_AUTH_TOKEN to the token that `ray get-auth-token` "
+            "prints on the head node (or put it in a file named by RAY_AUTH_TOKEN_PATH, or in ~/.ray/auth_token); "
+            "or, for a cluster without authentication, start every node with RAY_AUTH_MODE=disabled and set "
+            "RAY_AUTH_MODE=disabled here too.") from None
     return True
 
 

@@ -5,7 +5,9 @@ running the same command again continues a stopped sweep. See configs/paper-full
 With --backend ray each run is a Ray task that trains on its worker's own disk and keeps its run
 directory in --storage (a path every node sees, or a pyarrow.fs URI such as s3://bucket/prefix;
 default: --out), syncing it at every checkpoint; a run whose worker dies is retried and resumes
-from the storage. README: "Running the paper's protocol on a cluster".
+from the storage. A cluster with token authentication (Ray's default from 2.61) takes the driver's
+token from RAY_AUTH_TOKEN, the file RAY_AUTH_TOKEN_PATH names or ~/.ray/auth_token
+(`ray get-auth-token` on the head prints it). README: "Running the paper's protocol on a cluster".
 """
 # Each run is trained from its TrainConfig by training's own entry point (local: a `python -m training`
 # process, training.sweep; ray: a task of training.sweep_ray); the `qmlp train` command shown for it (the dry run, the head of its log) is the one that makes the
@@ -184,6 +186,10 @@ def run(args: argparse.Namespace) -> int:
     except SweepConfigError as e:
         raise CLIError(str(e)) from None
     except ConnectionError as e:
+        from training.sweep_ray import ClusterAuthError
+
+        if isinstance(e, ClusterAuthError):  # a token refused, or none to be had: its message says what to do
+            raise CLIError(str(e)) from None
         raise CLIError(f"cannot reach the Ray cluster at {args.address}: {e}") from None
     failed = sorted(name for name, rc in results.items() if rc != 0)
     print(f"{len(results) - len(failed)} of {len(results)} runs finished" + (f"; failed: {', '.join(failed)}" if failed
