@@ -12,6 +12,19 @@ import pytest  # noqa: E402
 from qmlp_ros.pytest_plugin import closed_loop, ros_domain  # noqa: E402, F401
 from tests.ros_helpers import Proc  # noqa: E402
 
+LONGEST_FIRST = ("test_training_learning.py", "test_sweep_ray_cluster.py", "test_robustness_report.py",
+                 "test_faults_parts.py", "test_faults_policy_node.py", "test_parity.py", "test_robustness_ros.py",
+                 "test_sim_e2e.py", "test_training_sweep.py", "test_scenarios.py", "test_faults_disk.py")
+"""the files that take longest (a serial clean-clone run on a 2-core AMD EPYC, 2026-12-23: 60-150 s each)"""
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The longest files first, the rest as collected (a stable sort: each file's own order is kept).
+    ./run-tests hands whole files to 2 workers (pytest-xdist --dist loadfile); a long file handed out last
+    kept one worker busy for minutes while the other had nothing left."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
 
 @pytest.fixture
 def procs(ros_domain, tmp_path):  # noqa: F811 - the fixture imported above

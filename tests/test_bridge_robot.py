@@ -194,8 +194,10 @@ def test_lockstep_commands_through_the_stepping_rules(procs):
 @pytest.mark.ros
 @pytest.mark.timeout(120)
 def test_realtime_late_commands_and_the_free_base_odometry(procs):
-    """Ant-v5 without contact forces in realtime at 10x: /odom beside each /joint_states with its stamp, the
-    pose the env's own qpos; answers that come a tick late are applied flagged late."""
+    """Ant-v5 without contact forces in real time: /odom beside each /joint_states with its stamp, the
+    pose the env's own qpos; answers that come a tick late are applied flagged late. Real time (50 ms
+    ticks), not 10x: the answer is this test's own callback, which on a loaded machine (the suite's
+    other worker) missed the 5 ms ticks of 10x often enough to make half the steps missing, not late."""
     kwargs = {"include_cfrc_ext_in_observation": False}
     gears = layout_for("Ant-v5", kwargs).gears
     pending: list[tuple[str, np.ndarray]] = []
@@ -209,7 +211,7 @@ def test_realtime_late_commands_and_the_free_base_odometry(procs):
     try:
         b = procs.start(qmlp_cmd("bridge", "--env", "Ant-v5", "--env-kwargs", json.dumps(kwargs),
                                  "--max-episode-steps", "40", "--ros-args", "-p", "interface:=robot",
-                                 "-p", "mode:=realtime", "-p", "rate_factor:=0.1", "-p", "episodes:=1",
+                                 "-p", "mode:=realtime", "-p", "rate_factor:=1.0", "-p", "episodes:=1",
                                  "-p", "seed:=2"), "bridge")
         c.spin_until(lambda: b.p.poll() is not None and c.status.get("state") == "done", 90)
         assert b.wait(10) == 0, b.output()[-2000:]
