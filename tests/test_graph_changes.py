@@ -93,6 +93,9 @@ def test_participants_joining_a_realtime_run_cost_bounded_steps_and_nothing_stal
     # step's, never an older one than an action already applied in the episode
     newest: dict[int, int] = {}
     for lag in run.lags:
+        if lag.action_stamp_ns is None:  # no answer yet in this episode: the safe action the reset left held
+            assert lag.episode not in newest and lag.flags & topics.FLAG_LATE, lag  # (missing), never stale
+            continue
         assert lag.lag_steps is not None and lag.lag_steps >= 0, lag
         assert lag.action_stamp_ns >= newest.get(lag.episode, -1), lag
         newest[lag.episode] = lag.action_stamp_ns
