@@ -525,16 +525,14 @@ class SimRun:
             return
         self._codes = {}
         try:
+            # the bridge in its exit wait (<= EXIT_ACK_S) is not cut short; the policy node's wait overlaps it
             finishing = self._bridge_finishing() and not (self.failures or self._interrupted)
-            signalled = set()
             if finishing and "policy_node" in self.procs and self.procs["policy_node"].poll() is None:
-                os.kill(self.procs["policy_node"].pid, signal.SIGINT)  # its exit wait overlaps the bridge's
-                signalled.add("policy_node")
+                os.kill(self.procs["policy_node"].pid, signal.SIGINT)
             for name in ("bridge", "policy_node", "recorder"):
                 if name in self.procs:
-                    ends_itself = name == "bridge" and finishing  # in its exit wait (<= EXIT_ACK_S): not cut short
                     self._codes[name] = _stop(self.procs[name], 20 if name == "recorder" else 10,
-                                              signal_first=not (ends_itself or name in signalled))
+                                              signal_first=not (finishing and name != "recorder"))
             time.sleep(0.2)  # let the monitor take the last latched status
             deadline = time.monotonic() + 2.0  # a bridge that exited 0 sent its last status (the bag's check needs it)
             while (self._codes.get("bridge") == 0 and not published_counts(self.monitor.bridge_status)
