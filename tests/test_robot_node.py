@@ -14,12 +14,21 @@
   never acted on, and the node keeps running;
 - timer mode: commands at the control period (wall clock, 10x: dt/10), stale states withheld;
   with use_sim_time the ticks follow /clock.
+
+A policy node takes seconds to start (imports, DDS), most tests' own work a second or two: every test's node is
+started when the first test needs one, all together (`EARLY`), each in a ROS domain of its own, and each test
+takes its own (`early_node`), already running; each is stopped when its test ends. But for the 10x timer-mode
+test's: its rate and jitter are measured; it starts its own node, and runs first.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 import threading
 import time
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -38,7 +47,7 @@ from sim_bridge.core import SimCore
 from sim_bridge.envs import make_env
 from sim_bridge.layouts import card_layout, layout_for
 from tests.robot_helpers import TestRobot
-from tests.ros_helpers import qmlp_cmd
+from tests.ros_helpers import Proc, leased_domain, qmlp_cmd
 from training.evaluate import run_episodes
 
 pytestmark = [pytest.mark.ros]
@@ -66,11 +75,122 @@ def layout_policy(path, env_id, env_kwargs=None, seed=0, kind="mlp"):
     return path
 
 
-def start(procs, policy, *args, params=(), remaps=()):
-    """The policy node, alone, in robot mode; `params` as name:=value ROS parameters, `remaps` as from:=to."""
+def node_cmd(policy, *args, params=(), remaps=()) -> list[str]:
+    """argv of the policy node in robot mode; `params` as name:=value ROS parameters, `remaps` as from:=to."""
     ros = [x for p in params for x in ("-p", p)] + [x for r in remaps for x in ("-r", r)]
-    return procs.start(qmlp_cmd("policy-node", "--policy", str(policy), "--interface", "robot", *args,
-                                *(["--ros-args", *ros] if ros else [])), "policy_node")
+    return qmlp_cmd("policy-node", "--policy", str(policy), "--interface", "robot", *args,
+                    *(["--ros-args", *ros] if ros else []))
+
+
+# --- policy nodes started early --------------------------------------------------------------------------
+def _parity_nodes(d: Path) -> dict:
+    out = {}
+    for env_id, (kwargs, _, on_card) in ENVS.items():
+        path = d / f"{env_id}.safetensors"
+        pol = layout_policy(path, env_id, kwargs) if on_card else random_policy(path, env_id, "mlp")
+        for ci in ("normalized", "effort"):  # wall-clock stamps on a loaded machine: no age limit here
+            out[f"test_parity_with_a_robot[{env_id}-{ci}]"] = [
+                (node_cmd(pol, "--autostart", "--command-interface", ci, params=["max_state_age_s:=30.0"]), pol)]
+    return out
+
+
+def _other_nodes(d: Path) -> dict:
+    lifecycle = layout_policy(d / "a.safetensors", "HalfCheetah-v5", seed=1)
+    bad = layout_policy(d / "bad.safetensors", "HalfCheetah-v5")
+    timer = layout_policy(d / "timer.safetensors", "HalfCheetah-v5")
+    return {
+        "test_lifecycle_no_command_before_activate_one_zero_at_deactivate_and_a_swap_misses_no_step": [
+            (node_cmd(lifecycle, params=["max_state_age_s:=30.0"]), lifecycle)],
+        "test_bad_input_is_counted_never_acted_on": [
+            (node_cmd(bad, "--autostart", params=["max_state_age_s:=0.5", "log_throttle_s:=0.01"]), bad)],
+        "test_timer_mode_with_use_sim_time_ticks_on_clock_and_topics_move": [
+            (node_cmd(timer, "--autostart", "--control-mode", "timer",
+                      params=["use_sim_time:=true", "commands_topic:=/cheetah/effort_controller/commands"],
+                      remaps=["/joint_states:=/cheetah/joint_states"]), timer)],
+        "test_refusals_at_start_name_the_reason": [  # both refused at start: one domain for the two
+            (qmlp_cmd("policy-node", "--policy", str(random_policy(d / "hc.safetensors")), "--ros-args", "-p",
+                      "interface:=bogus"), None),
+            (qmlp_cmd("policy-node", "--interface", "robot", "--autostart", "--policy",
+                      str(random_policy(d / "ant.safetensors", "Ant-v5"))), None)],
+        "test_qmlp_interface_publishes_diagnostics_too": [
+            (qmlp_cmd("policy-node", "--policy", str(random_policy(d / "qmlp.safetensors"))), None)],
+    }
+
+
+@dataclass
+class EarlyNode:
+    """A test's policy node(s), started early in a ROS domain of their own, and the policy file of the first."""
+
+    domain: int
+    procs: list[Proc]
+    policy: Path | None
+
+    @property
+    def proc(self) -> Proc:
+        return self.procs[0]
+
+
+@contextlib.contextmanager
+def _domain_env(domain: int | None):
+    """os.environ's ROS_DOMAIN_ID set to `domain` meanwhile (None: unset), then as it was."""
+    old = os.environ.get("ROS_DOMAIN_ID")
+    if domain is None:
+        os.environ.pop("ROS_DOMAIN_ID", None)
+    else:
+        os.environ["ROS_DOMAIN_ID"] = str(domain)
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("ROS_DOMAIN_ID", None)
+        else:
+            os.environ["ROS_DOMAIN_ID"] = old
+
+
+@pytest.fixture(scope="module")
+def early(request, tmp_path_factory):
+    """The policy nodes of this module's selected tests in EARLY, all started at once: {test name: EarlyNode}.
+    Each is stopped by PID (SIGINT, then SIGKILL) by its test (early_node) or, left over, here."""
+    d = tmp_path_factory.mktemp("early")
+    want = {item.name for item in request.session.items if item.path == request.path}
+    nodes: dict[str, EarlyNode] = {}
+    with contextlib.ExitStack() as leases:
+        try:
+            for make in EARLY:
+                for test, parts in make(d).items():
+                    if test not in want:
+                        continue
+                    with _domain_env(os.environ.get("ROS_DOMAIN_ID")):  # the lease sets it: keep this process's
+                        domain = leases.enter_context(leased_domain())
+                    procs = [Proc(args, domain, d / f"{test}-{i}.log") for i, (args, _) in enumerate(parts)]
+                    nodes[test] = EarlyNode(domain, procs, parts[0][1])
+            yield nodes
+        finally:
+            for n in nodes.values():
+                for p in n.procs:
+                    p.interrupt()
+            for n in nodes.values():
+                for p in n.procs:
+                    p.stop()
+
+
+EARLY = (_parity_nodes, _other_nodes)
+"""who makes the early nodes (in the order of the tests), each {test name: [(argv, policy file), ...]}"""
+
+
+@pytest.fixture
+def early_node(request, early):
+    """This test's early node(s), with os.environ's ROS_DOMAIN_ID theirs while the test runs (its robot and any
+    client it makes join them there); stopped afterwards, all at once."""
+    node = early[request.node.name]
+    try:
+        with _domain_env(node.domain):
+            yield node
+    finally:
+        for p in node.procs:
+            p.interrupt()
+        for p in node.procs:
+            p.stop()
 
 
 @pytest.fixture
@@ -89,19 +209,87 @@ def robot_factory():
             r.close()
 
 
+# --- timer mode ---------------------------------------------------------------------------------------------
+def stream(robot, obs, seconds, every_s, clock_step_ns=None, sim_ns=None):
+    """Publish the state every `every_s` wall seconds for `seconds`; with sim time, /clock first."""
+    end = time.monotonic() + seconds
+    nxt = time.monotonic()
+    clock_pub = getattr(robot, "_clock_pub", None)
+    while time.monotonic() < end:
+        if time.monotonic() >= nxt:
+            if clock_step_ns is not None:
+                sim_ns += clock_step_ns
+                c = Clock()
+                c.clock.sec, c.clock.nanosec = divmod(sim_ns, 1_000_000_000)
+                clock_pub.publish(c)
+                robot.publish_state(obs, stamp_ns=sim_ns)
+            else:
+                robot.publish_state(obs)
+            nxt += every_s
+        robot.ex.spin_once(timeout_sec=max(0.0, min(0.001, nxt - time.monotonic())))
+    return sim_ns
+
+
+@pytest.mark.timeout(120)
+def test_timer_mode_commands_at_the_period_and_withholds_stale_states(procs, robot_factory, tmp_path):
+    """The node commands at its period while states come, then withholds them when they are stale. It starts its
+    own node and runs first, before the early nodes start: nothing else of this module runs beside it."""
+    env_id = "HalfCheetah-v5"
+    layout = layout_for(env_id)
+    period = layout.dt / 10  # 10x realtime: 5 ms
+    pol = layout_policy(tmp_path / "p.safetensors", env_id)
+    robot = robot_factory(env_id, {}, layout.action_joints, "effort")
+    node = procs.start(node_cmd(pol, "--autostart", "--control-mode", "timer",
+                                params=[f"control_period_s:={period}", f"max_state_age_s:={10 * period}"]),
+                       "policy_node")
+    robot.wait_state("active")
+    robot.connected()
+    obs = robot.core.reset(seed=0)
+    stream(robot, obs, 0.5, period / 2)  # warm up
+    n0 = len(robot.commands)
+    t0 = time.monotonic()
+    stream(robot, obs, 2.0, period / 2)
+    t1 = time.monotonic()
+    cmds = robot.commands[n0:]
+    gaps = np.diff([c.t for c in cmds]) * 1e3
+    rate = len(cmds) / (t1 - t0)
+    jitter = {"mean_ms": float(gaps.mean()), "std_ms": float(gaps.std()),
+              "p1_ms": float(np.percentile(gaps, 1)), "p99_ms": float(np.percentile(gaps, 99)),
+              "max_ms": float(gaps.max())}
+    st = robot.wait(lambda: robot.status[-1]["commands"] >= n0 + len(cmds) and robot.status[-1], 10, "status")
+    print(f"timer at {period * 1e3:g} ms: {rate:.1f} commands/s (target {1 / period:.0f}); inter-arrival at the "
+          f"robot {jitter}; node tick lateness {st.get('tick_lateness_ms')}; missed {st['missed_ticks']}, "
+          f"late {st['late_ticks']}, reused {st['reused_states']}")
+    assert 0.8 / period <= rate <= 1.05 / period, rate
+    assert abs(jitter["mean_ms"] - period * 1e3) < 0.2 * period * 1e3, jitter
+    ages = [(c.t, c.stamp_ns) for c in cmds]
+    assert all(s is not None for _, s in ages)
+
+    # --- the robot stops publishing: after max_state_age_s the node withholds every command ------------------
+    stale0 = st["withheld_stale"]
+    last_state = time.monotonic()
+    robot.spin(0.5)
+    late = [c for c in robot.commands if c.t > last_state + 10 * period + 0.15]
+    assert not late, f"{len(late)} commands on a state older than max_state_age_s"
+    st = robot.wait(lambda: robot.status[-1]["withheld_stale"] >= stale0 + 40 and robot.status[-1], 10, "withheld")
+    n = len(robot.commands)
+    stream(robot, obs, 0.3, period / 2)  # fresh states again: commands again
+    assert len(robot.commands) > n + 20
+    assert node.alive() and node.stop() == 0
+
+
 # --- parity -----------------------------------------------------------------------------------------------
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("command_interface", ["normalized", "effort"])
 @pytest.mark.parametrize("env_id", list(ENVS))
-def test_parity_with_a_robot(procs, robot_factory, tmp_path, env_id, command_interface):
-    kwargs, steps, on_card = ENVS[env_id]
-    path = tmp_path / "p.safetensors"
-    pol = layout_policy(path, env_id, kwargs) if on_card else random_policy(path, env_id, "mlp")
+def test_parity_with_a_robot(early_node, robot_factory, env_id, command_interface):
+    """The node (started early, _parity_nodes: --autostart, the command interface, no state age limit) answers
+    the robot's states; the robot's returns are eval's to 1e-9, and the node counts every state and command."""
+    kwargs, steps, _ = ENVS[env_id]
+    pol, node = early_node.policy, early_node.proc
     layout = layout_for(env_id, kwargs)
     env_kwargs = kwargs | {"max_episode_steps": steps}
     robot = robot_factory(env_id, env_kwargs, layout.action_joints, command_interface)
-    node = start(procs, pol, "--autostart", "--command-interface", command_interface,
-                 params=["max_state_age_s:=30.0"])  # wall-clock stamps on a loaded machine: no age limit here
     robot.wait_state("active")
     robot.connected()
     assert robot.node.count_subscribers(topics.OBSERVATION) == 0, "robot mode never reads /qmlp/observation"
@@ -140,14 +328,14 @@ def change_state(robot: TestRobot, transition: int, timeout: float = 20.0) -> bo
 
 @pytest.mark.timeout(120)
 def test_lifecycle_no_command_before_activate_one_zero_at_deactivate_and_a_swap_misses_no_step(
-        procs, robot_factory, tmp_path):
+        early_node, robot_factory, tmp_path):
+    """The node (started early, not autostarted: policy a) is walked through its lifecycle by the test."""
     env_id, steps = "HalfCheetah-v5", 200
-    pa = layout_policy(tmp_path / "a.safetensors", env_id, seed=1)
+    pa, node = early_node.policy, early_node.proc
     pb = layout_policy(tmp_path / "b.safetensors", env_id, seed=2)
     other = layout_policy(tmp_path / "walker.safetensors", "Walker2d-v5")  # 17 obs, 6 actions too: same dims
     layout = layout_for(env_id)
     robot = robot_factory(env_id, {"max_episode_steps": steps}, layout.action_joints, "effort")
-    node = start(procs, pa, params=["max_state_age_s:=30.0"])
     robot.wait_state("unconfigured")
     obs = robot.core.reset(seed=0)
 
@@ -217,12 +405,12 @@ def test_lifecycle_no_command_before_activate_one_zero_at_deactivate_and_a_swap_
 
 # --- bad input ---------------------------------------------------------------------------------------------
 @pytest.mark.timeout(120)
-def test_bad_input_is_counted_never_acted_on(procs, robot_factory, tmp_path):
+def test_bad_input_is_counted_never_acted_on(early_node, robot_factory):
+    """The node (started early: --autostart, max_state_age_s 0.5, log_throttle_s 0.01) gets bad states."""
     env_id = "HalfCheetah-v5"
-    pol = layout_policy(tmp_path / "p.safetensors", env_id)
+    node = early_node.proc
     layout = layout_for(env_id)
     robot = robot_factory(env_id, {}, layout.action_joints, "normalized")
-    node = start(procs, pol, "--autostart", params=["max_state_age_s:=0.5", "log_throttle_s:=0.01"])
     robot.wait_state("active")
     robot.connected()
     obs = robot.core.reset(seed=0)
@@ -286,84 +474,17 @@ def test_bad_input_is_counted_never_acted_on(procs, robot_factory, tmp_path):
     assert len(robot.commands) == n + 1 and not robot.commands[-1].data.any()
 
 
-# --- timer mode ---------------------------------------------------------------------------------------------
-def stream(robot, obs, seconds, every_s, clock_step_ns=None, sim_ns=None):
-    """Publish the state every `every_s` wall seconds for `seconds`; with sim time, /clock first."""
-    end = time.monotonic() + seconds
-    nxt = time.monotonic()
-    clock_pub = getattr(robot, "_clock_pub", None)
-    while time.monotonic() < end:
-        if time.monotonic() >= nxt:
-            if clock_step_ns is not None:
-                sim_ns += clock_step_ns
-                c = Clock()
-                c.clock.sec, c.clock.nanosec = divmod(sim_ns, 1_000_000_000)
-                clock_pub.publish(c)
-                robot.publish_state(obs, stamp_ns=sim_ns)
-            else:
-                robot.publish_state(obs)
-            nxt += every_s
-        robot.ex.spin_once(timeout_sec=max(0.0, min(0.001, nxt - time.monotonic())))
-    return sim_ns
-
-
+# --- timer mode with sim time ------------------------------------------------------------------------------
 @pytest.mark.timeout(120)
-def test_timer_mode_commands_at_the_period_and_withholds_stale_states(procs, robot_factory, tmp_path):
-    env_id = "HalfCheetah-v5"
-    layout = layout_for(env_id)
-    period = layout.dt / 10  # 10x realtime: 5 ms
-    pol = layout_policy(tmp_path / "p.safetensors", env_id)
-    robot = robot_factory(env_id, {}, layout.action_joints, "effort")
-    node = start(procs, pol, "--autostart", "--control-mode", "timer",
-                 params=[f"control_period_s:={period}", f"max_state_age_s:={10 * period}"])
-    robot.wait_state("active")
-    robot.connected()
-    obs = robot.core.reset(seed=0)
-    stream(robot, obs, 0.5, period / 2)  # warm up
-    n0 = len(robot.commands)
-    t0 = time.monotonic()
-    stream(robot, obs, 2.0, period / 2)
-    t1 = time.monotonic()
-    cmds = robot.commands[n0:]
-    gaps = np.diff([c.t for c in cmds]) * 1e3
-    rate = len(cmds) / (t1 - t0)
-    jitter = {"mean_ms": float(gaps.mean()), "std_ms": float(gaps.std()),
-              "p1_ms": float(np.percentile(gaps, 1)), "p99_ms": float(np.percentile(gaps, 99)),
-              "max_ms": float(gaps.max())}
-    st = robot.wait(lambda: robot.status[-1]["commands"] >= n0 + len(cmds) and robot.status[-1], 10, "status")
-    print(f"timer at {period * 1e3:g} ms: {rate:.1f} commands/s (target {1 / period:.0f}); inter-arrival at the "
-          f"robot {jitter}; node tick lateness {st.get('tick_lateness_ms')}; missed {st['missed_ticks']}, "
-          f"late {st['late_ticks']}, reused {st['reused_states']}")
-    assert 0.8 / period <= rate <= 1.05 / period, rate
-    assert abs(jitter["mean_ms"] - period * 1e3) < 0.2 * period * 1e3, jitter
-    ages = [(c.t, c.stamp_ns) for c in cmds]
-    assert all(s is not None for _, s in ages)
-
-    # --- the robot stops publishing: after max_state_age_s the node withholds every command ------------------
-    stale0 = st["withheld_stale"]
-    last_state = time.monotonic()
-    robot.spin(0.5)
-    late = [c for c in robot.commands if c.t > last_state + 10 * period + 0.15]
-    assert not late, f"{len(late)} commands on a state older than max_state_age_s"
-    st = robot.wait(lambda: robot.status[-1]["withheld_stale"] >= stale0 + 40 and robot.status[-1], 10, "withheld")
-    n = len(robot.commands)
-    stream(robot, obs, 0.3, period / 2)  # fresh states again: commands again
-    assert len(robot.commands) > n + 20
-    assert node.alive() and node.stop() == 0
-
-
-@pytest.mark.timeout(120)
-def test_timer_mode_with_use_sim_time_ticks_on_clock_and_topics_move(procs, robot_factory, tmp_path):
-    """Also: the state topic remapped with -r, the commands topic set by its parameter."""
+def test_timer_mode_with_use_sim_time_ticks_on_clock_and_topics_move(early_node, robot_factory):
+    """Also: the state topic remapped with -r, the commands topic set by its parameter (the node started early,
+    with no /clock until now)."""
     env_id = "HalfCheetah-v5"
     layout = layout_for(env_id)  # dt 0.05 s of sim time
-    pol = layout_policy(tmp_path / "p.safetensors", env_id)
+    node = early_node.proc
     robot = robot_factory(env_id, {}, layout.action_joints, "effort", joint_states_topic="/cheetah/joint_states",
                           commands_topic="/cheetah/effort_controller/commands")
     robot._clock_pub = robot.node.create_publisher(Clock, topics.CLOCK, topics.qos("clock"))
-    node = start(procs, pol, "--autostart", "--control-mode", "timer",
-                 params=["use_sim_time:=true", "commands_topic:=/cheetah/effort_controller/commands"],
-                 remaps=["/joint_states:=/cheetah/joint_states"])
     robot.wait_state("active")
     robot.connected()
     obs = robot.core.reset(seed=0)
@@ -385,11 +506,9 @@ def test_timer_mode_with_use_sim_time_ticks_on_clock_and_topics_move(procs, robo
 
 # --- start-up refusals, and the qmlp interface's diagnostics ----------------------------------------------
 @pytest.mark.timeout(120)
-def test_refusals_at_start_name_the_reason(procs, tmp_path):
-    bogus = procs.start(qmlp_cmd("policy-node", "--policy", str(random_policy(tmp_path / "hc.safetensors")),
-                                 "--ros-args", "-p", "interface:=bogus"), "bogus")
-    ant = procs.start(qmlp_cmd("policy-node", "--interface", "robot", "--autostart", "--policy",
-                               str(random_policy(tmp_path / "ant.safetensors", "Ant-v5"))), "ant")
+def test_refusals_at_start_name_the_reason(early_node):
+    """Started early (_other_nodes): `interface:=bogus`, and Ant-v5 with its default options in robot mode."""
+    bogus, ant = early_node.procs
     assert bogus.wait(60) == 2
     assert "qmlp policy-node: error: interface must be one of qmlp, robot, got 'bogus'" in bogus.output()
     assert ant.wait(60) == 2, ant.output()
@@ -398,9 +517,10 @@ def test_refusals_at_start_name_the_reason(procs, tmp_path):
 
 
 @pytest.mark.timeout(60)
-def test_qmlp_interface_publishes_diagnostics_too(procs, robot_factory, tmp_path):
+def test_qmlp_interface_publishes_diagnostics_too(early_node, robot_factory):
+    """The qmlp-interface node (started early, nothing to answer) publishes /diagnostics as the robot one does."""
+    node = early_node.proc
     robot = robot_factory("HalfCheetah-v5", {}, layout_for("HalfCheetah-v5").action_joints)
-    node = procs.start(qmlp_cmd("policy-node", "--policy", str(random_policy(tmp_path / "p.safetensors"))), "qmlp")
     robot.wait(lambda: len(robot.diagnostics) >= 2, 30, "two /diagnostics messages")
     d = robot.diagnostics[-1]
     values = {kv.key: kv.value for kv in d.values}
