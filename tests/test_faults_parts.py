@@ -19,7 +19,6 @@ import json
 import os
 import re
 import signal
-import subprocess
 import time
 from pathlib import Path
 
@@ -29,7 +28,7 @@ from qmlp_ros.bag.analysis import read_records
 from qmlp_ros.bag.reader import BagError, message_counts, read_summary
 from qmlp_ros.testing import random_policy as small_policy
 from sim_bridge import topics as T
-from tests.ros_helpers import qmlp_cmd, wait_for
+from tests.ros_helpers import wait_for
 
 pytestmark = [pytest.mark.ros]
 ENV = "HalfCheetah-v5"
@@ -52,10 +51,14 @@ def printed_counts(log: str) -> dict:
 
 
 @pytest.mark.timeout(90)
-def test_recorder_killed_all_but_the_last_second_recoverable(closed_loop, tmp_path):
-    loop = closed_loop.start(small_policy(tmp_path / "p.safetensors"), ENV, episodes=0, max_episode_steps=300,
+def test_recorder_killed_all_but_the_last_second_recoverable(closed_loop, tmp_path, capsys):
+    """The recorder SIGKILLed mid-run: the loop goes on, and `qmlp bag recover` gives back every step from the
+    first on, to within 1 s of the kill (episodes of 100 steps: the recovered part crosses resets)."""
+    from qmlp_ros.cli.main import main
+
+    loop = closed_loop.start(small_policy(tmp_path / "p.safetensors"), ENV, episodes=0, max_episode_steps=100,
                              check=False)
-    wait_for(lambda: bridge_steps(loop) >= 500, 60, what="500 steps recorded")
+    wait_for(lambda: bridge_steps(loop) >= 200, 60, what="200 steps recorded")
     time.sleep(0.7)  # past a flush, so the kill lands at a random point of the flush period
     killed_ns = time.time_ns()
     loop.kill("recorder")
@@ -67,10 +70,11 @@ def test_recorder_killed_all_but_the_last_second_recoverable(closed_loop, tmp_pa
     with pytest.raises(BagError, match="recover"):
         read_summary(run.bag)  # no summary: the reader says what to do
 
-    r = subprocess.run(qmlp_cmd("bag", "recover", str(run.bag), "--json"), capture_output=True, text=True,
-                       timeout=60)
-    assert r.returncode == 0, r.stdout + r.stderr
-    rec = json.loads(r.stdout)
+    capsys.readouterr()
+    code = main(["bag", "recover", str(run.bag), "--json"])  # the command, in this process
+    out = capsys.readouterr()
+    assert code == 0, out.out + out.err
+    rec = json.loads(out.out)
     assert rec["messages"] > 0 and not rec["complete_before"]
     steps = sorted(read_records(run.bag).steps, key=lambda s: s.stamp_ns)
     # from the very first step, with no hole: episode e's steps 1..n, episodes in order
@@ -89,9 +93,11 @@ def test_recorder_killed_all_but_the_last_second_recoverable(closed_loop, tmp_pa
 
 @pytest.mark.timeout(90)
 def test_bridge_killed_policy_node_and_recorder_stay_up_and_the_bag_is_finished(closed_loop, tmp_path):
-    loop = closed_loop.start(small_policy(tmp_path / "p.safetensors"), ENV, episodes=0, max_episode_steps=300,
+    """The bridge SIGKILLed after 150 steps (a reset among them): the policy node and the recorder stay up, and
+    stopped, the recorder finishes the bag, every observation and action the policy node had in it."""
+    loop = closed_loop.start(small_policy(tmp_path / "p.safetensors"), ENV, episodes=0, max_episode_steps=100,
                              check=False)
-    wait_for(lambda: bridge_steps(loop) >= 300, 60, what="300 steps")
+    wait_for(lambda: bridge_steps(loop) >= 150, 60, what="150 steps")
     loop.kill("bridge")
     time.sleep(2.0)
     procs = loop.sim.procs
@@ -109,7 +115,7 @@ def test_bridge_killed_policy_node_and_recorder_stay_up_and_the_bag_is_finished(
     policy = printed_counts(run.result.logs["policy_node"])
     # the policy node answered every observation it got, the recorder kept every one of both
     assert counts[T.ACTION] == policy["actions"] == policy["observations"] == counts[T.OBSERVATION]
-    assert counts[T.STEP] >= 300
+    assert counts[T.STEP] >= 150
 
 
 @pytest.mark.timeout(120)

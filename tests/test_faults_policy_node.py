@@ -187,6 +187,11 @@ def test_qmlp_sim_reports_a_dead_policy_node(ros_domain, tmp_path, keep_going):
         assert 200 <= steps < 400, "stopped soon after the death"
 
 
-def test_qmlp_sim_help_documents_keep_going():
-    out = subprocess.run(qmlp_cmd("sim", "--help"), capture_output=True, text=True, timeout=60).stdout
-    assert "--keep-going" in out and "FLAG_WATCHDOG" in out
+def test_qmlp_sim_help_documents_keep_going(capsys):
+    """`qmlp sim --help` (the command's parser, in this process) documents --keep-going and what it does."""
+    from qmlp_ros.cli.main import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["sim", "--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0 and "--keep-going" in out and "FLAG_WATCHDOG" in out
