@@ -38,7 +38,8 @@ ROBOT_STEPS = {"HalfCheetah-v5": 50, "Hopper-v5": 120, "Ant-v5": 50}
 """--max-episode-steps per env of the robot-interface parity runs"""
 ROBOT_CASES = [(env, ci) for env in ("HalfCheetah-v5", "Hopper-v5", "Ant-v5") for ci in ("normalized", "effort")]
 SLOTS = 2
-"""runs at a time: on 2 cores a second lockstep loop beside one costs it little (start-up and exit are waits)"""
+"""runs at a time: a run's parts wait on each other and on DDS most of the time (a lockstep run of ~10 s uses ~6 s
+of CPU); on this 2-core machine, loaded by other runs, the module took 151-163 s so, 204-225 s one run at a time"""
 
 
 # --- the runs, in the background --------------------------------------------------------------------------
