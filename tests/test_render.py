@@ -4,10 +4,13 @@ BipedalWalker from its recorded actions). Small frames and short episodes keep i
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
+import signal
 import subprocess
+from pathlib import Path
 
 import imageio_ffmpeg
 import mujoco
@@ -23,23 +26,48 @@ from sim_bridge.envs import make_env
 from sim_bridge.perturb import DynamicsScales, MujocoDynamics
 from sim_bridge.ros_process import child_env
 from sim_bridge.sim_state import layout_of
+from tests.cli_inprocess import qmlp
 from tests.ros_helpers import qmlp_cmd
 
 pytestmark = [pytest.mark.ros]
 STEPS, W, H = 6, 64, 48  # per episode; pixels
+SIMS = {"HalfCheetah-v5": (2, ("--gear-scale", "0.7", "1.3")), "BipedalWalker-v3": (1, ("--seed", "5"))}
+"""the bags' `qmlp sim` runs: env -> (episodes, more arguments). The cheetah's gear scales are drawn per
+episode: the action replay below must apply each episode's draw."""
 
 
-def _sim(tmp_path_factory, env_id: str, episodes: int, *extra: str):
-    tmp = tmp_path_factory.mktemp(env_id)
-    pol = random_policy(tmp / "p.safetensors", env=env_id, seed=1)
-    bag = tmp / "bag"
-    with leased_domain() as domain:
-        r = subprocess.run(qmlp_cmd("sim", "--env", env_id, "--policy", str(pol), "--episodes", str(episodes),
-                                    "--max-episode-steps", str(STEPS), "--bag", str(bag), "--json", *extra),
-                           capture_output=True, text=True, timeout=240, env=child_env(domain, PYTHONUNBUFFERED="1"),
-                           cwd=tmp)
-    assert r.returncode == 0, r.stdout + r.stderr
-    return bag
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory) -> dict[str, Path]:
+    """env -> the bag of its SIMS run. Both run at once, each in a ROS domain of its own (lockstep: what they
+    record does not depend on what else runs); one after the other, the module waited for two start-ups."""
+    with contextlib.ExitStack() as leases:
+        started = {}
+        try:
+            for env_id, (episodes, extra) in SIMS.items():
+                domain = leases.enter_context(leased_domain())
+                tmp = tmp_path_factory.mktemp(env_id)
+                pol = random_policy(tmp / "p.safetensors", env=env_id, seed=1)
+                with open(tmp / "out.log", "wb") as log:
+                    p = subprocess.Popen(qmlp_cmd("sim", "--env", env_id, "--policy", str(pol), "--episodes",
+                                                  str(episodes), "--max-episode-steps", str(STEPS), "--bag",
+                                                  str(tmp / "bag"), "--json", *extra),
+                                         stdout=log, stderr=subprocess.STDOUT,
+                                         env=child_env(domain, PYTHONUNBUFFERED="1"), cwd=tmp)
+                started[env_id] = (p, tmp)
+            for p, _ in started.values():
+                p.wait(timeout=240)
+        finally:
+            for p, _ in started.values():  # a run that failed to end: stopped by PID (qmlp sim stops its parts)
+                if p.poll() is None:
+                    p.send_signal(signal.SIGINT)
+                    try:
+                        p.wait(timeout=30)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+                        p.wait(timeout=10)
+    for p, tmp in started.values():
+        assert p.returncode == 0, (tmp / "out.log").read_text()
+    return {env_id: tmp / "bag" for env_id, (_, tmp) in started.items()}
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -50,14 +78,13 @@ def headless_gl():
 
 
 @pytest.fixture(scope="module")
-def cheetah_bag(tmp_path_factory):
-    # gear scales drawn per episode: the action replay below must apply each episode's draw
-    return _sim(tmp_path_factory, "HalfCheetah-v5", 2, "--gear-scale", "0.7", "1.3")
+def cheetah_bag(bags):
+    return bags["HalfCheetah-v5"]
 
 
 @pytest.fixture(scope="module")
-def walker_bag(tmp_path_factory):
-    return _sim(tmp_path_factory, "BipedalWalker-v3", 1, "--seed", "5")
+def walker_bag(bags):
+    return bags["BipedalWalker-v3"]
 
 
 def _live_frames(env_id: str, rec, episode: int, camera_name: str | None = "track"):
@@ -86,6 +113,14 @@ def _live_frames(env_id: str, rec, episode: int, camera_name: str | None = "trac
     return frames, states
 
 
+@pytest.fixture(scope="module")
+def cheetah_live(cheetah_bag):
+    """_live_frames of the cheetah bag's episodes 0 and 1, made once for the tests that compare with them
+    (each episode's env rendered from its recording: ~3 s apiece in software GL)."""
+    rec = read_recording(cheetah_bag)
+    return {ep: _live_frames("HalfCheetah-v5", rec, ep) for ep in (0, 1)}
+
+
 # --- what the bridge recorded ----------------------------------------------------------------------
 def test_bag_holds_the_state_of_every_step_and_reset(cheetah_bag):
     counts = message_counts(cheetah_bag)
@@ -103,10 +138,10 @@ def test_bag_holds_the_state_of_every_step_and_reset(cheetah_bag):
     assert states[0].msg.position[0] == 0.0  # MuJoCo time at the reset
 
 
-def test_recorded_states_are_the_live_envs(cheetah_bag):
+def test_recorded_states_are_the_live_envs(cheetah_bag, cheetah_live):
     rec = read_recording(cheetah_bag)
     for ep in (0, 1):
-        _, live = _live_frames("HalfCheetah-v5", rec, ep)
+        _, live = cheetah_live[ep]
         recorded = [f.state for f in rec.frames if f.episode == ep and f.step > 0]
         assert len(recorded) == len(live) == STEPS
         for a, b in zip(recorded, live, strict=True):
@@ -115,14 +150,14 @@ def test_recorded_states_are_the_live_envs(cheetah_bag):
 
 # --- frames -----------------------------------------------------------------------------------------
 @pytest.mark.parametrize("source", ["state", "actions"])
-def test_replayed_frames_equal_the_live_envs(cheetah_bag, source):
+def test_replayed_frames_equal_the_live_envs(cheetah_bag, cheetah_live, source):
     rec = read_recording(cheetah_bag, source=source)
     assert rec.episodes[0].dynamics != rec.episodes[1].dynamics  # each episode its own gear draw
     with Replayer(rec, W, H) as rp:
         replayed = {(f.episode, f.step): img for f, img in rp.frames(rec.frames)}
         assert rp.diverged is None
     for ep in (0, 1):
-        live, _ = _live_frames("HalfCheetah-v5", rec, ep)
+        live, _ = cheetah_live[ep]  # from the bag's own (state) reading: the same seed and draw for either source
         for k, img in enumerate(live):
             np.testing.assert_array_equal(replayed[(ep, k)], img, err_msg=f"episode {ep} step {k}")
     # the robot moves: the last frame of an episode is not its first
@@ -131,10 +166,10 @@ def test_replayed_frames_equal_the_live_envs(cheetah_bag, source):
 
 def test_mp4_has_one_frame_per_state_at_real_time(cheetah_bag, tmp_path):
     out = tmp_path / "run.mp4"
-    r = subprocess.run(qmlp_cmd("bag", "render", str(cheetah_bag), "--out", str(out), "--width", str(W),
-                                "--height", str(H), "--fast", "--json"), capture_output=True, text=True, timeout=240)
-    assert r.returncode == 0, r.stdout + r.stderr
-    res = json.loads(r.stdout)
+    rc, stdout, stderr = qmlp("bag", "render", str(cheetah_bag), "--out", str(out), "--width", str(W), "--height",
+                              str(H), "--fast", "--json")
+    assert rc == 0, stdout + stderr
+    res = json.loads(stdout)
     n = 2 * (STEPS + 1)
     assert res["frames"] == n and res["source"] == "state" and res["fps"] == pytest.approx(20.0)  # 1 / 0.05 s
     assert imageio_ffmpeg.count_frames_and_secs(str(out)) == (n, pytest.approx(n / 20.0))
