@@ -7,6 +7,7 @@ when the policy node dies.
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import time
 from pathlib import Path
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 
 from policies.policy_file import load_policy
-from qmlp_ros.testing import random_policy
+from qmlp_ros.testing import ClosedLoop, leased_domain, random_policy
 from sim_bridge import topics as T
 from sim_bridge.core import SimCore
 from training.evaluate import run_episodes
@@ -26,6 +27,8 @@ DECENT = [ROOT / "policies/shipped/HalfCheetah-v5-td3-qmlp.safetensors",
           ROOT / "runs/HalfCheetah-v5-td3-qmlp-s0/best.safetensors"]
 """a trained HalfCheetah actor, shipped or from the local training run; else Pendulum is trained"""
 ACTION_NOISE_LEVELS = (0.0, 0.1, 0.25)
+LATENCY = (3, 2, 40)
+"""the latency test's (action latency steps, observation latency steps, episode steps)"""
 
 
 @pytest.fixture(scope="module")
@@ -47,14 +50,39 @@ def decent_policy(tmp_path_factory) -> tuple[Path, str, int]:
     return out / "run" / "best.safetensors", "Pendulum-v1", 200
 
 
+@pytest.fixture(scope="module")
+def lockstep_runs(decent_policy, tmp_path_factory) -> dict:
+    """The lockstep loops of the tests below, run at once, each in a ROS domain of its own (lockstep: what they
+    record does not depend on what else runs; one after the other they took four start-ups and shutdowns):
+    ("noise", sigma) -> the decent policy under each ACTION_NOISE_LEVELS sigma, "latency" -> a random policy
+    under LATENCY's action and observation latency."""
+    policy, env, steps = decent_policy
+    k_act, k_obs, lat_steps = LATENCY
+    tmp = tmp_path_factory.mktemp("lockstep")
+    runs = {("noise", sigma): (policy, env, {"episodes": 2, "max_episode_steps": steps, "action_noise": sigma})
+            for sigma in ACTION_NOISE_LEVELS}
+    runs["latency"] = (random_policy(tmp / "p.safetensors"), "HalfCheetah-v5",
+                       {"episodes": 1, "max_episode_steps": lat_steps, "action_latency_steps": k_act,
+                        "obs_latency_steps": k_obs})
+    with contextlib.ExitStack() as stack:
+        loops = {}
+        for i, (key, (pol, env_id, kw)) in enumerate(runs.items()):
+            stack.enter_context(leased_domain())  # os.environ's ROS_DOMAIN_ID while the loop starts: its parts' own
+            (d := tmp / f"run{i}").mkdir()
+            starter = ClosedLoop(d)
+            stack.callback(starter.close)  # any part still running at the end is stopped by PID
+            loops[key] = starter.start(pol, env_id, **kw)
+        return {key: loop.finish() for key, loop in loops.items()}
 
 
 @pytest.mark.timeout(150)
-def test_action_noise_degrades_returns_monotonically(closed_loop, decent_policy):
+def test_action_noise_degrades_returns_monotonically(lockstep_runs, decent_policy):
+    """Returns fall with each action-noise level, and each level's are the in-process evaluation's (the bridge's
+    noise is the paper's model with eval's seeding)."""
     policy, env, steps = decent_policy
     means = []
     for sigma in ACTION_NOISE_LEVELS:
-        run = closed_loop(policy, env, episodes=2, max_episode_steps=steps, action_noise=sigma)
+        run = lockstep_runs[("noise", sigma)]
         a = run.analysis
         assert a.returns["n"] == 2 and a.steps["watchdog"] == 0 and a.pairing["unanswered"] == 0
         assert a.pairing["lag_steps"] == {"0": 2 * steps}  # lockstep: every action answers its own step
@@ -69,11 +97,10 @@ def test_action_noise_degrades_returns_monotonically(closed_loop, decent_policy)
     assert all(b < a for a, b in zip(means, means[1:], strict=False)), f"means over {ACTION_NOISE_LEVELS}: {means}"
 
 
-@pytest.mark.timeout(120)
-def test_latency_k_shows_as_k_steps_in_the_pairing(closed_loop, tmp_path):
-    k_act, k_obs, steps = 3, 2, 40
-    run = closed_loop(random_policy(tmp_path / "p.safetensors"), "HalfCheetah-v5", episodes=1,
-                      max_episode_steps=steps, action_latency_steps=k_act, obs_latency_steps=k_obs)
+@pytest.mark.timeout(150)
+def test_latency_k_shows_as_k_steps_in_the_pairing(lockstep_runs):
+    k_act, k_obs, steps = LATENCY
+    run = lockstep_runs["latency"]
     lags = run.lags
     assert len(lags) == steps
     # the first k_act steps apply the safe action that fills the latency line: it answers nothing
