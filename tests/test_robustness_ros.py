@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 
 import numpy as np
 import pytest
@@ -16,7 +14,7 @@ from qmlp_ros.bag.analysis import analyze
 from qmlp_ros.robustness_ros import LOOP_LEVELS, Cell, levels_for
 from sim_bridge.core import SimCore
 from sim_bridge.envs import env_info
-from tests.ros_helpers import qmlp_cmd
+from tests.cli_inprocess import qmlp
 from training.evaluate import run_episodes
 from training.metrics import relative_gain
 
@@ -52,16 +50,18 @@ def test_levels_and_cells():
 
 @pytest.mark.ros
 @pytest.mark.timeout(200)
-def test_via_ros_tables_from_bags(ros_domain, tmp_path):
+def test_via_ros_tables_from_bags(ros_domain, tmp_path, monkeypatch):
+    """`qmlp robustness --via-ros` (run in this process: its cells' loops are processes of their own) on two
+    runs: one bag per cell whose returns are the table's, the in-process returns where the cell has no latency,
+    the gain rows from the bags' returns, and the Markdown's tables."""
     runs = [fake_run(tmp_path / "mlp", "mlp"), fake_run(tmp_path / "qmlp", "qmlp")]
     out = tmp_path / "out"
-    r = subprocess.run(qmlp_cmd("robustness", "--via-ros", *map(str, runs), "--kinds", "action,obs_latency",
-                                "--levels", "1", "--episodes", "1", "--max-episode-steps", str(STEPS), "--out",
-                                str(out), "--json"),
-                       capture_output=True, text=True, timeout=190, env=os.environ | {"PYTHONUNBUFFERED": "1"},
-                       cwd=tmp_path)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    res = json.loads(r.stdout)
+    monkeypatch.chdir(tmp_path)
+    rc, stdout, stderr = qmlp("robustness", "--via-ros", *map(str, runs), "--kinds", "action,obs_latency",
+                              "--levels", "1", "--episodes", "1", "--max-episode-steps", str(STEPS), "--out",
+                              str(out), "--json")
+    assert rc == 0, stdout[-3000:] + stderr[-3000:]
+    res = json.loads(stdout)
     cells = {(c["cell"]["actor"], c["cell"]["kind"], c["cell"]["level"]): c for c in res["cells"]}
     assert set(cells) == {(a, k, lv) for a in ("mlp", "qmlp") for k, lv in
                           (("none", 0.0), ("action", 0.05), ("obs_latency", 1.0))}
