@@ -351,6 +351,15 @@ def _raise_terminated(signum, _frame) -> None:
     raise Terminated(signal.Signals(signum).name)
 
 
+PART_STOP_S = 15.0
+"""how long `stop` lets the bridge and the policy node exit after SIGINT before it SIGKILLs them: their exit
+waits up to EXIT_ACK_S (8 s) for every reader's acknowledgement (a SIGKILLed reader's endpoint stays until its
+DDS lease runs out, so it takes the whole wait), plus the rest of their shutdown, which took over 2 s on a loaded
+2-core machine (a bridge SIGKILLed at 10 s, test_scenarios' watchdog test, load 5-8)"""
+RECORDER_STOP_S = 20.0
+"""the same for the recorder, which also finishes the bag (summary, index) before it exits"""
+
+
 def _stop(p: subprocess.Popen, timeout: float, signal_first: bool = True) -> int:
     """SIGINT `p` (not when `signal_first` is False: it ends on its own, or was signalled already), wait up to
     `timeout` s for it to exit, then SIGKILL it; returns its exit status."""
@@ -531,7 +540,7 @@ class SimRun:
                 os.kill(self.procs["policy_node"].pid, signal.SIGINT)
             for name in ("bridge", "policy_node", "recorder"):
                 if name in self.procs:
-                    self._codes[name] = _stop(self.procs[name], 20 if name == "recorder" else 10,
+                    self._codes[name] = _stop(self.procs[name], RECORDER_STOP_S if name == "recorder" else PART_STOP_S,
                                               signal_first=not (finishing and name != "recorder"))
             time.sleep(0.2)  # let the monitor take the last latched status
             deadline = time.monotonic() + 2.0  # a bridge that exited 0 sent its last status (the bag's check needs it)

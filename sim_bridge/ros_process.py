@@ -230,8 +230,8 @@ def serve_ready(executor: SingleThreadedExecutor, limit: int) -> int:
 EXIT_ACK_S = 8.0
 """at exit, the longest wait for every reader to acknowledge every message (wait_until_acked): above two of
 Fast DDS's default 3 s heartbeat periods (one to learn of a hole and repair it, one more for the acknowledgement:
-what a user's own profiles file, which replaces DDS_PROFILES_FILE, may bring back), below the 10 s that `qmlp sim`
-gives a part it stops before it kills it. With DDS_PROFILES_FILE's 100 ms heartbeat the wait takes ~0.1 s."""
+what a user's own profiles file, which replaces DDS_PROFILES_FILE, may bring back), well below the 15 s that `qmlp sim`
+gives a part it stops before it kills it (qmlp_ros.launcher.PART_STOP_S). With DDS_PROFILES_FILE's 100 ms heartbeat the wait takes ~0.1 s."""
 
 
 def wait_until_acked(publishers: Iterable[Any], timeout_s: float = EXIT_ACK_S) -> list[str]:
