@@ -33,6 +33,10 @@ own servers listen on all interfaces whatever the address: it has no option for 
 RAY = str(Path(sys.executable).with_name("ray"))
 ENV = {"RAY_USAGE_STATS_ENABLED": "0"}
 """what every Ray process a test starts adds to its environment (RayCluster.env: this and the cluster's token)"""
+HEAD_ENV = {"RAY_health_check_period_ms": "1000", "RAY_health_check_failure_threshold": "3"}
+"""what the head's processes add: its GCS marks a node whose raylet stopped answering dead after 3 missed health
+checks 1 s apart (Ray's default: 5, 3 s apart), so the runs of a killed node are retried ~3 s after the kill,
+not ~15 s; a raylet that answers late, as on a loaded machine, still has 3 checks of 10 s each (a check's timeout)"""
 
 
 def free_port() -> int:
@@ -89,6 +93,7 @@ class RayNode:
             self.address = f"{LOOPBACK}:{self.port}"
             args += ["--head", f"--port={self.port}", "--include-dashboard=false",
                      f"--ray-client-server-port={free_port()}"]
+            env = {**env, **HEAD_ENV}
         else:
             self.address = head_address
             args.append(f"--address={head_address}")
@@ -108,7 +113,7 @@ class RayNode:
                 return
             if self.proc.poll() is not None:
                 break
-            time.sleep(0.3)
+            time.sleep(0.1)
         raise RuntimeError(f"ray node {self.name} did not start (exit {self.proc.poll()}); its log:\n"
                            + self.log_path.read_text(errors="replace")[-3000:])
 

@@ -2,7 +2,8 @@
 
 Each node has 1 CPU, so the two runs of a sweep train at once, one per node, each in its own
 node's scratch directory, and reach each other only through the storage. The driver is
-`python -m qmlp_ros sweep` as a child process, as a user runs it.
+`python -m qmlp_ros sweep` as a child process, as a user runs it. The tests share one cluster (its
+start-up is ~15 s); the one that kills the second node comes last.
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ RUNS = ("Pendulum-v1-td3-mlp-s0", "Pendulum-v1-td3-qmlp-s0")
 
 @pytest.fixture(scope="module")
 def cluster():
-    """A head and a second node, 1 CPU each; stopped by PID at the end (the second may be killed by a test)."""
+    """A head and a second node, 1 CPU each; stopped by PID at the end (the second may be killed by a test: the
+    last one in this file)."""
     c = RayCluster()
     try:
         c.add("head")
@@ -119,86 +121,45 @@ def test_sweep_on_two_nodes_keeps_every_run_in_the_storage_and_report_reads_it(c
         assert f"of Ray task Pendulum-v1/td3/{spec[0]}/{spec[1]} on {LOOPBACK}" in log  # the task's name
         assert "done: 400 steps" in log and f"actors in {run}/best.safetensors" in log
     assert not list(storage.rglob("*.part"))
-    # qmlp report reads the storage
+    # qmlp report reads the storage, and beside it (both only read it) the same command again: everything is
+    # done, nothing is submitted
+    again_proc = qmlp(children, *args, log=tmp_path / "again.log", env=cluster.env)
     rep = subprocess.run([sys.executable, "-m", "qmlp_ros", "report", str(storage)], capture_output=True, text=True,
                          cwd=ROOT, timeout=120)
     assert rep.returncode == 0, rep.stderr
     assert "| Pendulum-v1 | TD3 | Q-MLP | 1 | 3 | 400 |" in rep.stdout
-    # the same command again: everything is done, nothing is submitted
-    again = finish(qmlp(children, *args, log=tmp_path / "again.log", env=cluster.env), tmp_path / "again.log", 120)
+    again = finish(again_proc, tmp_path / "again.log", 120)
     assert "2 runs in" in again and "2 done, 0 to resume, 0 new" in again and "submitted" not in again
 
 
-@pytest.mark.parametrize("token", ["wrong", "missing"])
-def test_a_driver_without_the_clusters_token_is_refused_with_what_to_do(cluster, children, tmp_path, token):
-    """A driver with another token, or with none (no RAY_AUTH_TOKEN*, an empty home): exit 2 with one message
-    that says what the cluster expects, what the driver sent and how to fix it; nothing submitted or written."""
-    home = tmp_path / "home"
-    home.mkdir()
-    env: dict[str, str | None] = {**cluster.env, "HOME": str(home), "RAY_AUTH_TOKEN_PATH": None,
-                                  "RAY_AUTH_TOKEN": secrets.token_hex(32) if token == "wrong" else None}
-    storage = tmp_path / "storage"
-    log = tmp_path / "sweep.log"
-    proc = qmlp(children, "sweep", str(TINY), "--backend", "ray", "--address", cluster.head.address,
-                "--storage", str(storage), log=log, env=env)
-    out = finish(proc, log, 120)
-    assert proc.returncode == 2, out
-    assert f"the Ray cluster at {cluster.head.address} refused this driver" in out, out
-    assert "Expected: the cluster's authentication token" in out
-    sent = ("sent: the token in RAY_AUTH_TOKEN" if token == "wrong" else
-            f"sent: no token (RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH and {home}/.ray/auth_token are unset or absent)")
-    assert sent in out, out
-    assert "set RAY_AUTH_TOKEN to the token that `ray get-auth-token` prints on the head node" in out
-    assert "start every node with RAY_AUTH_MODE=disabled and set RAY_AUTH_MODE=disabled here too" in out
-    assert "Traceback" not in out and "submitted" not in out and cluster.token not in out, out
-    assert not storage.exists() or not any(storage.iterdir()), list(storage.rglob("*"))
-    assert not (home / ".ray").exists()  # a driver of an existing cluster makes no token of its own
-
-
-def test_a_run_whose_node_dies_resumes_from_its_last_synced_checkpoint(cluster, children, tmp_path):
-    """Kill the second node mid-run: the run is retried on the head from the storage's checkpoint, and its
-    progress.csv is an uninterrupted run's (every evaluation once); a file:// URI storage."""
-    second = cluster.nodes[1]
-    if second.proc.poll() is not None:
-        pytest.skip("the second node is gone")
-    config = tmp_path / "kill.yaml"
-    config.write_text(TINY.read_text().replace("steps: 400", "steps: 1000"))
-    storage = tmp_path / "storage"
-    log = tmp_path / "sweep.log"
-    sweep = qmlp(children, "sweep", str(config), "--backend", "ray", "--address", cluster.head.address,
-                 "--storage", f"file://{storage}", "--max-retries", "2", log=log, env=cluster.env)
-    # the run on the second node, once it has synced a checkpoint
-    victim, end = None, time.monotonic() + 120
-    while time.monotonic() < end and sweep.poll() is None:
-        here = [d.name.split("-pid")[0] for d in second.scratch.iterdir()] if second.scratch.is_dir() else []
-        victim = here[0] if here else None
-        if victim and (synced_step(storage, victim) or 0) >= 200:
-            break
-        time.sleep(0.05)
-    else:
-        sweep.kill()
-        pytest.fail(f"no run on the second node synced a checkpoint; driver output:\n{log.read_text()[-3000:]}")
-    second.kill()
-    killed_at = synced_step(storage, victim)
-    assert killed_at is not None and 200 <= killed_at < 1000, killed_at
-    # the uninterrupted reference: the same config, trained alone while the sweep goes on
-    (tmp_path / "ref.json").write_text((storage / victim / "config.json").read_text())
-    ref = subprocess.Popen([sys.executable, "-m", "training", str(tmp_path / "ref.json"), "--out",
-                            str(tmp_path / "ref")], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
-                           env={**os.environ, "OMP_NUM_THREADS": "1"})
-    children.append(ref)
-    out = finish(sweep, log, 240)
-    assert ref.wait(timeout=120) == 0
-    assert "2 of 2 runs finished" in out, out
-    assert re.search(rf"retry    {victim}: attempt 2 of 3 on {LOOPBACK} \(node \w+\), resuming at step "
-                     rf"{killed_at:,} from file://{storage}/{victim}", out), out
-    assert "2 runs: 2 done, 0 failed, 1 retried" in out, out
-    run_log = (storage / f"{victim}.log").read_text()
-    assert f"resuming at step {killed_at:,}" in run_log and "done: 1,000 steps" in run_log
-    assert progress_table(storage / victim) == progress_table(tmp_path / "ref")
-    other = next(n for n in RUNS if n != victim)
-    assert [r["step"] for r in read_progress(storage / other / "progress.csv")] == list(range(0, 1001, 200))
-    assert not list(storage.rglob("*.part"))
+def test_a_driver_without_the_clusters_token_is_refused_with_what_to_do(cluster, children, tmp_path):
+    """A driver with another token, and one with none (no RAY_AUTH_TOKEN*, an empty home), side by side: each
+    exits 2 with one message that says what the cluster expects, what the driver sent and how to fix it;
+    nothing submitted or written."""
+    drivers = {}
+    for token in ("wrong", "missing"):
+        home = tmp_path / token / "home"
+        home.mkdir(parents=True)
+        env: dict[str, str | None] = {**cluster.env, "HOME": str(home), "RAY_AUTH_TOKEN_PATH": None,
+                                      "RAY_AUTH_TOKEN": secrets.token_hex(32) if token == "wrong" else None}
+        storage = tmp_path / token / "storage"
+        log = tmp_path / token / "sweep.log"
+        proc = qmlp(children, "sweep", str(TINY), "--backend", "ray", "--address", cluster.head.address,
+                    "--storage", str(storage), log=log, env=env)
+        drivers[token] = proc, home, storage, log
+    for token, (proc, home, storage, log) in drivers.items():
+        out = finish(proc, log, 120)
+        assert proc.returncode == 2, out
+        assert f"the Ray cluster at {cluster.head.address} refused this driver" in out, out
+        assert "Expected: the cluster's authentication token" in out
+        sent = ("sent: the token in RAY_AUTH_TOKEN" if token == "wrong" else
+                f"sent: no token (RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH and {home}/.ray/auth_token are unset or absent)")
+        assert sent in out, out
+        assert "set RAY_AUTH_TOKEN to the token that `ray get-auth-token` prints on the head node" in out
+        assert "start every node with RAY_AUTH_MODE=disabled and set RAY_AUTH_MODE=disabled here too" in out
+        assert "Traceback" not in out and "submitted" not in out and cluster.token not in out, out
+        assert not storage.exists() or not any(storage.iterdir()), list(storage.rglob("*"))
+        assert not (home / ".ray").exists()  # a driver of an existing cluster makes no token of its own
 
 
 # long enough that the driver is still running when the test's SIGINT comes, on a loaded machine too (1,000
@@ -208,7 +169,8 @@ CTRL_C_STEPS = 4000
 
 def test_ctrl_c_on_the_driver_cancels_and_the_same_command_resumes(cluster, children, tmp_path):
     """SIGINT once a run has synced a checkpoint: the driver cancels its tasks and exits 130; the same
-    command resumes that run from the storage and finishes the sweep, every evaluation once."""
+    command resumes that run from the storage and finishes the sweep, every evaluation once (both nodes
+    alive: the runs train side by side, and each node's cancelled scratch directory is checked)."""
     config = tmp_path / "ctrl-c.yaml"
     config.write_text(TINY.read_text().replace("steps: 400", f"steps: {CTRL_C_STEPS}"))
     storage = tmp_path / "storage"
@@ -236,3 +198,53 @@ def test_ctrl_c_on_the_driver_cancels_and_the_same_command_resumes(cluster, chil
     for node in cluster.nodes:  # the cancelled attempts' scratch directories went when a task next started there
         if node.proc.poll() is None:
             assert not any(node.scratch.iterdir()), f"{node.name} kept a scratch directory"
+
+
+# a checkpoint synced at 200 (the kill), then 400 and the end: the run is killed within ms of its first sync
+KILL_STEPS = 600
+
+
+def test_a_run_whose_node_dies_resumes_from_its_last_synced_checkpoint(cluster, children, tmp_path):
+    """Kill the second node mid-run: the run is retried on the head from the storage's checkpoint, and its
+    progress.csv is an uninterrupted run's (every evaluation once); a file:// URI storage."""
+    second = cluster.nodes[1]
+    if second.proc.poll() is not None:
+        pytest.skip("the second node is gone")
+    config = tmp_path / "kill.yaml"
+    config.write_text(TINY.read_text().replace("steps: 400", f"steps: {KILL_STEPS}"))
+    storage = tmp_path / "storage"
+    log = tmp_path / "sweep.log"
+    sweep = qmlp(children, "sweep", str(config), "--backend", "ray", "--address", cluster.head.address,
+                 "--storage", f"file://{storage}", "--max-retries", "2", log=log, env=cluster.env)
+    # the run on the second node, once it has synced a checkpoint
+    victim, end = None, time.monotonic() + 120
+    while time.monotonic() < end and sweep.poll() is None:
+        here = [d.name.split("-pid")[0] for d in second.scratch.iterdir()] if second.scratch.is_dir() else []
+        victim = here[0] if here else None
+        if victim and (synced_step(storage, victim) or 0) >= 200:
+            break
+        time.sleep(0.05)
+    else:
+        sweep.kill()
+        pytest.fail(f"no run on the second node synced a checkpoint; driver output:\n{log.read_text()[-3000:]}")
+    second.kill()
+    killed_at = synced_step(storage, victim)
+    assert killed_at is not None and 200 <= killed_at < KILL_STEPS, killed_at
+    # the uninterrupted reference: the same config, trained alone while the sweep goes on
+    (tmp_path / "ref.json").write_text((storage / victim / "config.json").read_text())
+    ref = subprocess.Popen([sys.executable, "-m", "training", str(tmp_path / "ref.json"), "--out",
+                            str(tmp_path / "ref")], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+                           env={**os.environ, "OMP_NUM_THREADS": "1"})
+    children.append(ref)
+    out = finish(sweep, log, 240)
+    assert ref.wait(timeout=120) == 0
+    assert "2 of 2 runs finished" in out, out
+    assert re.search(rf"retry    {victim}: attempt 2 of 3 on {LOOPBACK} \(node \w+\), resuming at step "
+                     rf"{killed_at:,} from file://{storage}/{victim}", out), out
+    assert "2 runs: 2 done, 0 failed, 1 retried" in out, out
+    run_log = (storage / f"{victim}.log").read_text()
+    assert f"resuming at step {killed_at:,}" in run_log and f"done: {KILL_STEPS:,} steps" in run_log
+    assert progress_table(storage / victim) == progress_table(tmp_path / "ref")
+    other = next(n for n in RUNS if n != victim)
+    assert [r["step"] for r in read_progress(storage / other / "progress.csv")] == list(range(0, KILL_STEPS + 1, 200))
+    assert not list(storage.rglob("*.part"))
