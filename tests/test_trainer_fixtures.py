@@ -14,14 +14,16 @@ training/batched.py), with 1 torch thread. `qmlp train` today must:
   change continue under it.
 
 The cells are compared as text (`csv` strings, not floats), so a change in the last printed
-digit fails. The numbers depend on the floating-point results of the machine's torch and
-numpy builds: the same code prints other last digits on a CPU without AVX-512 (e.g. step 800's
-eval_std_return 74.8106 on Sapphire Rapids, 74.8107 on an AMD EPYC with AVX2). So there is one
-set of fixtures per CPU kind (`cpu_kind()`: torch's CPU capability and numpy's AVX-512F), each
-made by make.sh with the old code on a machine of that kind (its made-on.json says which), and
-the tests read the set of the machine they run on. On a kind with no set they skip, naming the
-make.sh command that makes one: a set made with today's trainer would prove nothing, so the
-set must come from commit 76a9409, not from the trainer under test.
+digit fails. The numbers depend on the floating-point results of the machine's torch build, whose
+BLAS is Intel's MKL, and MKL picks its kernels by CPU vendor as well as by instruction set: the
+same code prints step 800's eval_std_return as 74.8106 on an Intel Sapphire Rapids (AVX-512) and
+74.8107 on AMD EPYCs with AVX2 and with AVX-512 alike (the AMD set, made on the AVX2 one, passes
+whole on the AVX-512 one, 2026-12-24). So there is one set of fixtures per CPU kind
+(`cpu_kind()`: the vendor, and for Intel torch's CPU capability), each made by make.sh with the
+old code on a machine of that kind (its made-on.json says which), and the tests read the set of
+the machine they run on. On a kind with no set they skip, naming the make.sh command that makes
+one: a set made with today's trainer would prove nothing, so the set must come from commit
+76a9409, not from the trainer under test.
 """
 
 from __future__ import annotations
@@ -34,19 +36,18 @@ from pathlib import Path
 
 import pytest
 import torch
-from numpy._core._multiarray_umath import __cpu_features__
 
 from qmlp_ros.cli.main import main
 
 
 def cpu_kind() -> str:
-    """The CPU kind the runs' last digits depend on, which names its fixture set: torch's CPU
-    capability (the vector width of its kernels) and whether numpy has AVX-512F (its SIMD loops,
-    the env's math). make.sh asks this function where to write. numpy's part is a precaution: only
-    torch's was seen to change the digits (both differ between the two machines the sets come from)."""
-    # __cpu_features__ is what numpy.show_runtime() reads: numpy has no public API for it
-    numpy = "numpy-avx512f" if __cpu_features__["AVX512F"] else "numpy-no-avx512f"
-    return f"torch-{torch.backends.cpu.get_cpu_capability().lower()}.{numpy}"
+    """The CPU kind the runs' last digits depend on, which names its fixture set: "amd" on AMD CPUs
+    (MKL gave the same digits with AVX2 and with AVX-512 there), "intel-<torch's CPU capability>"
+    on Intel ones, "other-<capability>" elsewhere. make.sh asks this function where to write."""
+    cpuinfo = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
+    vendor = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("vendor_id")), "")
+    capability = torch.backends.cpu.get_cpu_capability().lower()
+    return {"AuthenticAMD": "amd", "GenuineIntel": f"intel-{capability}"}.get(vendor, f"other-{capability}")
 
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "trainer" / cpu_kind()
