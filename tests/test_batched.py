@@ -16,7 +16,7 @@ from training.config import TrainConfig
 from training.progress import read_progress
 from training.trainer import parse_seeds, seed_dirs, train, train_seeds
 
-# Pendulum episodes are all 200 steps, so every seed's checkpoints fall on the same steps.
+# Checkpoints every 200 steps, every seed's at the same step (here also an episode end: Pendulum's are 200 steps).
 TINY = TrainConfig(env="Pendulum-v1", algo="td3", actor="qmlp", steps=400, start_steps=100, batch_size=32,
                    hidden=32, critic_hidden=64, eval_every=100, eval_episodes=1, checkpoint_every=200,
                    buffer_size=5_000)

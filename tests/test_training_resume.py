@@ -23,8 +23,8 @@ from tests.train_helpers import train_child as child
 from training.config import TrainConfig
 from training.trainer import train
 
-# Evaluations every 100 steps, mid-episode too (Pendulum episodes are 200 steps); checkpoints at
-# episode ends after every 200 steps: evaluations past the last checkpoint exist when it is killed
+# Evaluations every 100 steps, mid-episode too (Pendulum episodes are 200 steps); checkpoints every
+# 200 steps (here episode ends): evaluations past the last checkpoint exist when it is killed
 # (three chances before the end: evaluations 500, 700 and 900, each until the next checkpoint).
 CFG = dict(env="Pendulum-v1", algo="td3", actor="qmlp", seed=3, steps=1000, start_steps=200, batch_size=32,
            hidden=32, critic_hidden=64, eval_every=100, eval_episodes=1, checkpoint_every=200, buffer_size=10_000)

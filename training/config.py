@@ -72,7 +72,7 @@ class TrainConfig:
     eval_episodes: int = 10
     """deterministic episodes per evaluation"""
     checkpoint_every: int = 25_000
-    """write a resumable training state at the first episode end after every this many steps"""
+    """write a resumable training state every this many steps (every seed of a batch at once, mid-episode too)"""
     threads: int = 1
     """torch intra-op threads: 1 suits runs two at a time on 2 cores; 2 makes a lone run on an otherwise idle 2-core machine ~1.4x faster (benchmarks/README.md)"""
     obs_history: int = 1

@@ -29,16 +29,20 @@ latency and noise, the actions in the latency line, the episode's latencies and 
 asymmetric actor-critic. The buffer stores [actor input | privileged state] as one observation.
 
 Same seed, same machine: the same progress.csv (but for the wall-time columns), killed
-and resumed or not. Checkpoints are taken per seed, at that seed's first episode end after
-every `checkpoint_every` steps (so no env state need be saved mid-episode), in one format
-whatever K is:
+and resumed or not. Checkpoints are taken every `checkpoint_every` steps, for every seed of a
+batch at the same step, wherever their episodes stand, in one format whatever K is. An env's
+state cannot be saved mid-episode in general (Box2D's cannot), so a checkpoint holds instead what
+rebuilds it: the env RNG's state before the episode's reset and the actions applied since; resume
+resets the env from that state and replays those actions (at most one episode, well under a
+second), then checks the replayed episode return and observation against the saved ones and
+refuses to go on if they differ (an env that is not deterministic). So:
 
 - any one seed's directory can be resumed alone, `qmlp train --resume DIR`;
-- a batch can be resumed as a batch, `qmlp train --seeds ... --resume PARENT`, when every
-  seed's latest checkpoint is at the same step, which is always so for envs whose episodes
-  all have the same length (HalfCheetah: 1,000 steps) and otherwise only by chance. Where
-  they differ, Trainer refuses, and `qmlp train --seeds ... --resume PARENT` resumes one batch per
-  common step, one after another (qmlp_ros.cli.train_cmd.step_groups).
+- a batch resumes as a batch, `qmlp train --seeds ... --resume PARENT`: its seeds' checkpoints
+  are at one step. Where they are not (a seed resumed alone further, or checkpoints written
+  before this scheme, at each seed's own episode end), Trainer refuses, and
+  `qmlp train --seeds ... --resume PARENT` resumes one batch per common step, one after another
+  (qmlp_ros.cli.train_cmd.step_groups).
 
 A seed of a batch computes the same mathematics as a run of that seed alone (a test checks
 the update seed by seed); its floating-point results can differ from a lone run's in the
@@ -163,9 +167,12 @@ class SeedRun:
     best_return: float = -float("inf")
     last_eval: dict | None = None
     ep_ret: float = 0.0
-    next_ckpt: int = 0
     ckpt_step: int = -1
     """the step of this seed's latest checkpoint (-1: none yet)"""
+    reset_rng: dict | None = None
+    """the env RNG's state just before this episode's reset (None: the first episode, reset with the seed)"""
+    ep_actions: list = field(default_factory=list)
+    """the actions applied in this episode so far: with reset_rng, what a checkpoint needs to rebuild the env"""
     wall_offset: float = 0.0
 
 
@@ -242,13 +249,12 @@ class Trainer:
             for k, r in enumerate(self.runs):
                 (r.run_dir / "config.json").write_text(json.dumps(r.cfg.to_json_dict(), indent=2))
                 r.progress = ProgressLog(r.run_dir / "progress.csv", perturbed=self.perturbed_core is not None)
-                obs[k] = self._stored(r, r.history.start(r.core.reset(seed=r.cfg.seed,
-                                                                         streams_seed=train_streams_seed(r.cfg.seed, 0))))
+                obs[k] = self._reset(r)
         from torch.utils.tensorboard import SummaryWriter
 
         for r in self.runs:
             r.tb = SummaryWriter(str(r.run_dir / "tb"), purge_step=self.t if resumed else None)
-            r.next_ckpt = (self.t // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+        next_ckpt = (self.t // cfg.checkpoint_every + 1) * cfg.checkpoint_every
         self.t_start_wall = time.perf_counter() - self.runs[0].wall_offset
         self._mark = (self.t, time.perf_counter())
         if self.t == 0 and self.runs[0].progress.rows == 0:
@@ -273,6 +279,7 @@ class Trainer:
                     if core.obs_dropped:  # the step applies the held action: that is the one stored and recorded
                         action[k] = core.held_action
                     res = core.step(action[k], checked=True)
+                    self.runs[k].ep_actions.append(action[k].copy())
                     next_obs[k] = self._stored(self.runs[k], self.runs[k].history.step(action[k], res.obs))
                     reward[k], terminated[k] = res.reward, res.terminated
                     self.runs[k].ep_ret += res.reward
@@ -293,26 +300,24 @@ class Trainer:
                         bar.set_postfix_str(self._postfix(), refresh=False)
                 if bar is not None and self.t % 100 == 0:
                     bar.update(100)
-                # --- episode ends, checkpoints (per seed) -----------------------------
+                # --- episode ends ------------------------------------------------------
                 for k in ends:
                     r = self.runs[k]
                     r.episodes += 1
                     r.tb.add_scalar("train/episode_return", r.ep_ret, self.t)
-                    if self.t >= r.next_ckpt or self.t >= cfg.steps:
-                        self._checkpoint(k)
-                        r.next_ckpt = (self.t // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-                    obs[k] = self._stored(r, r.history.start(r.core.reset(
-                        streams_seed=train_streams_seed(r.cfg.seed, r.episodes))))
-                    r.ep_ret = 0.0
+                    obs[k] = self._reset(r)
+                # --- checkpoints (every seed at one step) ------------------------------
+                if self.t >= next_ckpt:
+                    for k in range(K):
+                        self._checkpoint(k, obs[k])
+                    next_ckpt = (self.t // cfg.checkpoint_every + 1) * cfg.checkpoint_every
         finally:
             if bar is not None:
                 bar.close()
         for k, r in enumerate(self.runs):
             self._save_actor(k, "last.safetensors", r.last_eval["eval_mean_return"] if r.last_eval else None)
-            if r.ckpt_step != self.t:
-                # the run ended mid-episode: record where it ended (resume with a higher --steps restarts
-                # that episode from a reset, which is the only difference from an uninterrupted run)
-                self._checkpoint(k)
+            if r.ckpt_step != self.t:  # where the run ended (resume with a higher --steps goes on from there)
+                self._checkpoint(k, obs[k])
             r.tb.close()
         return [{"run_dir": str(r.run_dir), "seed": r.cfg.seed, "steps": self.t, "best_return": r.best_return,
                  "last_eval": r.last_eval} for r in self.runs]
@@ -378,16 +383,35 @@ class Trainer:
                           env_kwargs=dict(self.cfg.env_kwargs))
         save_policy(r.run_dir / name, card, self.agent.actor_state_dict(k))
 
-    def _checkpoint(self, k: int) -> None:
-        """Seed k's full training state at its episode boundary (its env is reset right after)."""
+    def _reset(self, r: SeedRun) -> np.ndarray:
+        """Start seed r's next training episode (index r.episodes); the stored observation to act on.
+        The first is seeded with the run's seed, the others go on from the env's RNG (kept, for checkpoints)."""
+        r.ep_actions.clear()
+        r.ep_ret = 0.0
+        streams = train_streams_seed(r.cfg.seed, r.episodes)
+        if r.episodes == 0:
+            r.reset_rng = None
+            raw = r.core.reset(seed=r.cfg.seed, streams_seed=streams)
+        else:
+            r.reset_rng = r.core.env.unwrapped.np_random.bit_generator.state
+            raw = r.core.reset(streams_seed=streams)
+        return self._stored(r, r.history.start(raw))
+
+    def _checkpoint(self, k: int, obs: np.ndarray) -> None:
+        """Seed k's full training state, `obs` the stored observation it acts on next (mid-episode or not)."""
         r = self.runs[k]
         self.buffer.save_new(r.run_dir / "checkpoint" / "buffer", k)
+        act_dim = self.info.act_dim
         state = {
             "t": self.t, "episodes": r.episodes, "best_return": r.best_return,
             "progress_rows": r.progress.rows, "last_eval": r.last_eval,
             "wall": time.perf_counter() - self.t_start_wall, "buffer_total": self.buffer.total,
             "agent": self.agent.state_dict(k), "torch_gen": r.gen.get_state(),
-            "rng": r.rng.bit_generator.state, "env_rng": r.core.env.unwrapped.np_random.bit_generator.state,
+            "rng": r.rng.bit_generator.state,
+            # the episode in progress, to rebuild by replay (see the module docstring)
+            "env_rng": r.reset_rng, "episode_actions": torch.from_numpy(
+                np.asarray(r.ep_actions, np.float32).reshape(len(r.ep_actions), act_dim)),
+            "episode_return": r.ep_ret, "obs": torch.from_numpy(np.array(obs, np.float32)),
             "config": dataclasses.asdict(r.cfg),
         }
         save_checkpoint(r.run_dir, state, self.t)
@@ -395,6 +419,31 @@ class Trainer:
         self._save_actor(k, "last.safetensors", r.last_eval["eval_mean_return"] if r.last_eval else None)
         if self.on_checkpoint is not None:
             self.on_checkpoint(r.run_dir, self.t)
+
+    def _replay(self, r: SeedRun, st: dict) -> np.ndarray:
+        """Rebuild seed r's training episode from its checkpoint: reset as it was reset, apply its actions;
+        the stored observation to go on from. Checkpoints written before replay existed were taken at an
+        episode end, their env_rng the state before the next reset: an episode with no actions yet."""
+        r.core.reset(seed=r.cfg.seed)  # make the env usable (its RNG exists), then put the RNG where it was
+        if st["env_rng"] is not None:
+            r.core.env.unwrapped.np_random.bit_generator.state = st["env_rng"]
+        obs = self._reset(r)
+        if st["env_rng"] is not None:
+            r.reset_rng = st["env_rng"]
+        actions = st["episode_actions"].numpy() if "episode_actions" in st else np.zeros((0, self.info.act_dim))
+        for a in actions:
+            res = r.core.step(a, checked=True)
+            r.ep_actions.append(np.array(a, np.float32))
+            r.ep_ret += res.reward
+            obs = self._stored(r, r.history.step(a, res.obs))
+        obs = np.asarray(obs, np.float32)
+        if "episode_actions" in st and (r.ep_ret != st["episode_return"] or not np.array_equal(obs, st["obs"].numpy())):
+            raise ValueError(
+                f"{r.run_dir}: replaying the episode in progress at the checkpoint ({len(actions)} steps) gave "
+                f"return {r.ep_ret!r} and observation {obs[:4]}..., expected {st['episode_return']!r} and "
+                f"{st['obs'].numpy()[:4]}...: {self.cfg.env} did not step deterministically here (another "
+                "machine or library version?). Resume where the run was trained, or start it again")
+        return obs
 
     def _restore(self, states: list[dict | None]) -> np.ndarray:
         """Every seed from its latest checkpoint (all at one step); the observations to go on from."""
@@ -414,10 +463,7 @@ class Trainer:
             r.rng.bit_generator.state = st["rng"]
             r.progress = ProgressLog(r.run_dir / "progress.csv", keep_rows=int(st["progress_rows"]),
                                      perturbed=self.perturbed_core is not None)
-            r.core.reset(seed=r.cfg.seed)  # make the env usable, then put its RNG where it was
-            r.core.env.unwrapped.np_random.bit_generator.state = st["env_rng"]
-            obs[k] = self._stored(r, r.history.start(r.core.reset(
-                streams_seed=train_streams_seed(r.cfg.seed, r.episodes))))
+            obs[k] = self._replay(r, st)
             r.ckpt_step = self.t
         self.buffer.load([r.run_dir / "checkpoint" / "buffer" for r in self.runs], int(have[0]["buffer_total"]))
         if self.batch:

@@ -129,10 +129,11 @@ def batch_run_config(args: argparse.Namespace, seed: int) -> Path:
 def step_groups(seeds: list[int], run_dirs: list[Path]) -> list[tuple[list[int], list[Path]]]:
     """The seeds of a batch to resume, grouped by the step of their latest checkpoints (earliest first).
 
-    A batch steps its seeds together, so it resumes only from one common step; seeds whose checkpoints
-    differ (a run killed between two seeds' episode ends, on an env whose episodes vary in length, or a
-    seed resumed alone further) are resumed as one batch per step, one after another, which is what each
-    seed would compute resumed alone."""
+    A batch steps its seeds together, so it resumes only from one common step. A batch checkpoints all
+    its seeds at one step, so its seeds differ only where one was resumed alone further, or where the
+    checkpoints were written before batch checkpoints (each seed's at its own episode end, on an env whose
+    episodes vary in length): those are resumed as one batch per step, one after another, which is what
+    each seed would compute resumed alone."""
     from training.checkpoint import checkpoint_step
 
     groups: dict[int, tuple[list[int], list[Path]]] = {}
