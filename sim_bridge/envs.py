@@ -83,7 +83,9 @@ def make_env(env_id: str, **kwargs):
     if not (np.all(np.isfinite(a.low)) and np.all(np.isfinite(a.high))):
         env.close()
         raise EnvError(f"env {env_id!r} has unbounded actions; qmlp's actors scale tanh to finite bounds")
-    return env
+    from .box2d_world import FreshBox2DWorld, needs_fresh_world
+
+    return FreshBox2DWorld(env) if needs_fresh_world(env) else env
 
 
 def info_of(env, env_id: str) -> EnvInfo:

@@ -13,8 +13,10 @@
 
 An action replay is checked as it goes: each replayed reward is compared with the recorded
 one, and the first step where they differ by more than `REWARD_TOL` is reported (frames after
-it are not the run's). Box2D is deterministic for the same seed and actions, so a
-BipedalWalker bag replays exactly (tests/test_render.py checks it).
+it are not the run's). Box2D is deterministic for the same seed and actions, and every
+BipedalWalker, the bridge's and the replayer's, resets in a new Box2D world
+(sim_bridge.box2d_world), so a BipedalWalker bag replays exactly, any episode on its own
+(tests/test_render.py checks it).
 
 Dynamics perturbations (`mass_scale`, `friction_scale`, `gear_scale`) scale the model per
 episode; the episode's draw (its start event's `dynamics`) is applied to the model before its
