@@ -21,14 +21,12 @@ holds the participant's send lock. Every send of that process waits meanwhile, a
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 
-from sim_bridge.ros_process import child_env
+from sim_bridge.ros_process import child_env, stop_by_pid
 
 BARE_NODE = ("import sys, time, rclpy\n"
              "rclpy.init()\n"
@@ -98,17 +96,7 @@ class Joiners:
                         j.node_ns = int(line.split()[1])
         finally:
             for p in procs:
-                stop_by_pid(p)
+                stop_by_pid(p, 5.0)
         return self.joins
 
 
-def stop_by_pid(p: subprocess.Popen, timeout: float = 5.0) -> None:
-    """SIGINT, then SIGKILL, to this one child (by its PID)."""
-    if p.poll() is not None:
-        return
-    os.kill(p.pid, signal.SIGINT)
-    try:
-        p.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        os.kill(p.pid, signal.SIGKILL)
-        p.wait(timeout=5)

@@ -56,7 +56,7 @@ from typing import Any
 
 from qmlp_ros.bag.space import DEFAULT_MIN_FREE_MB, default_log_dir
 from sim_bridge.params import BridgeConfig, changed, config_from_values, perturbations
-from sim_bridge.ros_process import PARENT_PID_VAR, child_env, ensure_local_discovery
+from sim_bridge.ros_process import PARENT_PID_VAR, child_env, ensure_local_discovery, stop_by_pid
 
 SIM_WATCHDOG_TIMEOUT_S = 1.0
 """`qmlp sim`'s watchdog_timeout, on purpose longer than the bridge's own 0.5 s (BridgeConfig).
@@ -360,20 +360,6 @@ RECORDER_STOP_S = 20.0
 """the same for the recorder, which also finishes the bag (summary, index) before it exits"""
 
 
-def _stop(p: subprocess.Popen, timeout: float, signal_first: bool = True) -> int:
-    """SIGINT `p` (not when `signal_first` is False: it ends on its own, or was signalled already), wait up to
-    `timeout` s for it to exit, then SIGKILL it; returns its exit status."""
-    if p.poll() is None:
-        if signal_first:
-            os.kill(p.pid, signal.SIGINT)
-        try:
-            p.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            os.kill(p.pid, signal.SIGKILL)
-            p.wait(timeout=5)
-    return p.returncode
-
-
 class SimRun:
     """A started loop whose parts can be watched and disturbed while it runs (scenario tests).
 
@@ -540,7 +526,7 @@ class SimRun:
                 os.kill(self.procs["policy_node"].pid, signal.SIGINT)
             for name in ("bridge", "policy_node", "recorder"):
                 if name in self.procs:
-                    self._codes[name] = _stop(self.procs[name], RECORDER_STOP_S if name == "recorder" else PART_STOP_S,
+                    self._codes[name] = stop_by_pid(self.procs[name], RECORDER_STOP_S if name == "recorder" else PART_STOP_S,
                                               signal_first=not (finishing and name != "recorder"))
             time.sleep(0.2)  # let the monitor take the last latched status
             deadline = time.monotonic() + 2.0  # a bridge that exited 0 sent its last status (the bag's check needs it)

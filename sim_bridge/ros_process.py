@@ -33,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -78,6 +79,22 @@ def child_env(domain_id: int | None = None, **extra: str) -> dict:
         env["ROS_DOMAIN_ID"] = str(domain_id)
     env.update(extra)
     return env
+
+
+def stop_by_pid(p: subprocess.Popen, timeout: float, signal_first: bool = True) -> int:
+    """Stop one child by its PID: SIGINT (not when `signal_first` is False: it ends on its own, or was
+    signalled already; a node or `qmlp sim` then stops in order), wait up to `timeout` s for it to
+    exit, then SIGKILL it. Its exit status. The launcher, the graph-churn load and the tests stop
+    their children so."""
+    if p.poll() is None:
+        if signal_first:
+            os.kill(p.pid, signal.SIGINT)
+        try:
+            p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait(timeout=10)
+    return p.returncode
 
 
 def exit_with_parent() -> None:

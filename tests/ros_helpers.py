@@ -15,7 +15,7 @@ from pathlib import Path
 
 # The lease itself lives in qmlp_ros.testing (users' scenario tests need it too).
 from qmlp_ros.testing import leased_domain  # noqa: E402, F401
-from sim_bridge.ros_process import child_env
+from sim_bridge.ros_process import child_env, stop_by_pid  # noqa: F401 - tests stop children with it
 
 
 class Proc:

@@ -20,7 +20,7 @@ import pytest
 from qmlp_ros.bag.reader import iter_messages, read_run_metadata, read_summary
 from qmlp_ros.testing import random_policy as small_policy
 from sim_bridge import topics as T
-from tests.ros_helpers import qmlp_cmd, wait_for
+from tests.ros_helpers import qmlp_cmd, stop_by_pid, wait_for
 
 pytestmark = [pytest.mark.ros]
 ENV = "HalfCheetah-v5"
@@ -166,9 +166,7 @@ def test_qmlp_sim_reports_a_dead_policy_node(ros_domain, tmp_path, keep_going):
         os.kill(victim, signal.SIGKILL)
         out, _ = p.communicate(timeout=90)
     finally:
-        if p.poll() is None:
-            os.kill(p.pid, signal.SIGINT)  # qmlp sim stops its parts by PID
-            p.wait(timeout=30)
+        stop_by_pid(p, 30)  # qmlp sim stops its parts
         err.close()
     stderr = (tmp_path / "stderr.txt").read_text()
     printed = "".join(lines) + out

@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import os
 import re
-import signal
 import subprocess
 
 import pytest
 
 from qmlp_ros.launcher import last_meaningful_line
 from qmlp_ros.testing import random_policy as small_policy
-from tests.ros_helpers import qmlp_cmd
+from tests.ros_helpers import qmlp_cmd, stop_by_pid
 
 ENV = "HalfCheetah-v5"
 
@@ -40,9 +39,7 @@ def test_a_policy_file_deleted_between_validation_and_load_is_named_in_the_failu
         pol.unlink()
         out, err = p.communicate(timeout=120)
     finally:
-        if p.poll() is None:
-            os.kill(p.pid, signal.SIGINT)  # qmlp sim stops its parts by PID
-            p.wait(timeout=30)
+        stop_by_pid(p, 30)  # qmlp sim stops its parts
     assert p.returncode == 1, out + err
     assert re.search(rf"^FAILED: policy_node exited early with status 2: {re.escape(str(pol))}: no such file "
                      rf"\(log: .*policy_node\.log\)$", err, re.M), err

@@ -12,7 +12,6 @@ import contextlib
 import json
 import os
 import queue
-import signal
 import subprocess
 import threading
 import time
@@ -28,7 +27,7 @@ from qmlp_ros.testing import leased_domain, random_policy
 from sim_bridge import topics as T
 from sim_bridge.core import SimCore
 from sim_bridge.ros_process import child_env
-from tests.ros_helpers import qmlp_cmd
+from tests.ros_helpers import qmlp_cmd, stop_by_pid
 
 STEPS = {"HalfCheetah-v5": 60, "Hopper-v5": 150}
 """--max-episode-steps per env: short episodes (a random Hopper falls well before 150); each run has 2 or 3
@@ -145,7 +144,7 @@ class ParityJobs:
         try:
             job.stdout, job.stderr = p.communicate(timeout=job.timeout)
         except subprocess.TimeoutExpired:
-            _stop(p)
+            stop_by_pid(p, 30)
             job.stdout, job.stderr = p.communicate()
             job.stderr += f"\ntimed out after {job.timeout:g} s"
         finally:
@@ -157,21 +156,10 @@ class ParityJobs:
         for _ in self.threads:
             self.todo.put(None)
         for p in list(self.running.values()):
-            _stop(p)
+            stop_by_pid(p, 30)
         for t in self.threads:
             t.join(timeout=60)
         self._leases.close()
-
-
-def _stop(p: subprocess.Popen) -> None:
-    """SIGINT (qmlp stops its parts in order), then SIGKILL; by PID."""
-    if p.poll() is None:
-        os.kill(p.pid, signal.SIGINT)
-        try:
-            p.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.kill(p.pid, signal.SIGKILL)
-            p.wait(timeout=10)
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,6 @@ import contextlib
 import dataclasses
 import json
 import math
-import signal
 import subprocess
 from pathlib import Path
 
@@ -27,7 +26,7 @@ from sim_bridge.perturb import DynamicsScales, MujocoDynamics
 from sim_bridge.ros_process import child_env
 from sim_bridge.sim_state import layout_of
 from tests.cli_inprocess import qmlp
-from tests.ros_helpers import qmlp_cmd
+from tests.ros_helpers import qmlp_cmd, stop_by_pid
 
 pytestmark = [pytest.mark.ros]
 STEPS, W, H = 6, 64, 48  # per episode; pixels
@@ -58,13 +57,7 @@ def bags(tmp_path_factory) -> dict[str, Path]:
                 p.wait(timeout=240)
         finally:
             for p, _ in started.values():  # a run that failed to end: stopped by PID (qmlp sim stops its parts)
-                if p.poll() is None:
-                    p.send_signal(signal.SIGINT)
-                    try:
-                        p.wait(timeout=30)
-                    except subprocess.TimeoutExpired:
-                        p.kill()
-                        p.wait(timeout=10)
+                stop_by_pid(p, 30)
     for p, tmp in started.values():
         assert p.returncode == 0, (tmp / "out.log").read_text()
     return {env_id: tmp / "bag" for env_id, (_, tmp) in started.items()}

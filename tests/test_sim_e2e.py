@@ -21,7 +21,7 @@ from sim_bridge import topics as T
 from sim_bridge.core import SimCore
 from sim_bridge.ros_process import child_env
 from tests.cli_inprocess import qmlp
-from tests.ros_helpers import qmlp_cmd, wait_for
+from tests.ros_helpers import qmlp_cmd, stop_by_pid, wait_for
 from training.evaluate import run_episodes
 
 pytestmark = [pytest.mark.ros]
@@ -73,13 +73,7 @@ def sims(tmp_path_factory) -> dict[str, Sim]:
                 p.wait(timeout=240)  # the interrupted one: an orderly stop of three parts; slow under load
         finally:
             for p, *_ in started.values():  # a run that failed to end: stopped by PID (qmlp sim stops its parts)
-                if p.poll() is None:
-                    p.send_signal(signal.SIGINT)
-                    try:
-                        p.wait(timeout=30)
-                    except subprocess.TimeoutExpired:
-                        p.kill()
-                        p.wait(timeout=10)
+                stop_by_pid(p, 30)
     return {name: Sim(pol, bag, p.returncode, (tmp / "stdout").read_text(), (tmp / "stderr").read_text())
             for name, (p, pol, bag, tmp) in started.items()}
 
