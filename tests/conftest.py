@@ -20,8 +20,8 @@ LONGEST_FIRST = ("test_training_learning.py", "test_sweep_ray_cluster.py", "test
 
 def pytest_collection_modifyitems(session, config, items):
     """The longest files first, the rest as collected (a stable sort: each file's own order is kept).
-    With workers (QMLP_TEST_WORKERS=2 ./run-tests: pytest-xdist --dist loadfile, whole files each), a long
-    file handed out last kept one worker busy for minutes while the other had nothing left."""
+    With workers (./run-tests' default: pytest-xdist --dist loadfile, whole files each), a long file handed
+    out last kept one worker busy for minutes while the other had nothing left."""
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 

@@ -121,8 +121,9 @@ def values(st) -> dict[str, str]:
 
 @pytest.mark.ros
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize(("interface", "mode"), [("qmlp", "lockstep"), ("qmlp", "realtime"), ("robot", "lockstep"),
-                                                 ("robot", "realtime")])
+@pytest.mark.parametrize(("interface", "mode"), [
+    ("qmlp", "lockstep"), pytest.param("qmlp", "realtime", marks=pytest.mark.timing),
+    ("robot", "lockstep"), pytest.param("robot", "realtime", marks=pytest.mark.timing)])
 def test_bridge_publishes_diagnostics(procs, interface, mode):
     answers = "commands" if interface == "robot" else "actions"
     pol = Policy(procs.domain, interface)

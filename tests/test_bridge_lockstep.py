@@ -118,6 +118,7 @@ def test_lockstep_same_seed_same_episodes_and_gymnasium_parity(procs, tmp_path):
     np.testing.assert_array_equal(a["applied"][:60], acts[:60])
 
 
+@pytest.mark.timing
 # --- bad input and the watchdog ------------------------------------------------------------------
 @pytest.mark.timeout(60)
 def test_bad_actions_are_rejected_or_clipped_and_watchdog_applies_safe_action(procs, client):
@@ -318,6 +319,7 @@ def test_garbage_actions_never_crash_the_bridge(procs, client):
     assert st["rejected"] + st["stale"] + st["clipped"] > 200 and st["steps"] == 200, st
 
 
+@pytest.mark.timing
 # --- services while stepping; the bridge's scheduling ---------------------------------------------
 @pytest.mark.timeout(90)
 def test_services_answer_within_bounds_during_a_lockstep_run_and_threads_follow_the_mode(procs, client):

@@ -15,7 +15,7 @@ from sim_bridge import topics as T
 from tests.responder import Reply
 from tests.test_bridge_lockstep import DT_NS, bridge_cmd, client, finished  # noqa: F401 - client is a fixture
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.timing]
 PERIOD_S = 0.01  # HalfCheetah dt 0.05 x rate_factor 0.2
 
 

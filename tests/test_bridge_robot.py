@@ -191,6 +191,7 @@ def test_lockstep_commands_through_the_stepping_rules(procs):
         c.close()
 
 
+@pytest.mark.timing
 @pytest.mark.ros
 @pytest.mark.timeout(120)
 def test_realtime_late_commands_and_the_free_base_odometry(procs):

@@ -54,6 +54,7 @@ class StatusLog:
         return any(b[1] - a[1] >= n and b[2] == a[2] for a, b in zip(after, after[1:], strict=False))
 
 
+@pytest.mark.timing
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_policy_node_killed_mid_episode_watchdog_then_restart_resumes(closed_loop, tmp_path, mode):

@@ -36,7 +36,7 @@ from sim_bridge.layouts import layout_for
 from tests.robot_helpers import TestRobot
 from tests.ros_helpers import qmlp_cmd
 
-pytestmark = [pytest.mark.ros]
+pytestmark = [pytest.mark.ros, pytest.mark.timing]
 
 JOINS = 3
 STEPS, EPISODES = 1000, 4

@@ -243,6 +243,7 @@ def test_sigterm_finishes_bag(procs, publisher, tmp_path):
     assert read_summary(bag).counts() == {n: 500 for n in LOOP} == md.load(bag).counts(), missing_steps(bag, steps=500)
 
 
+@pytest.mark.timing
 @pytest.mark.ros
 @pytest.mark.timeout(90)
 def test_sigkill_loses_at_most_the_last_second(procs, publisher, tmp_path):

@@ -230,6 +230,7 @@ def stream(robot, obs, seconds, every_s, clock_step_ns=None, sim_ns=None):
     return sim_ns
 
 
+@pytest.mark.timing
 @pytest.mark.timeout(120)
 def test_timer_mode_commands_at_the_period_and_withholds_stale_states(procs, robot_factory, tmp_path):
     """The node commands at its period while states come, then withholds them when they are stale. It starts its

@@ -114,6 +114,7 @@ def test_latency_k_shows_as_k_steps_in_the_pairing(lockstep_runs):
     assert run.analysis.steps["watchdog"] == 0
 
 
+@pytest.mark.timing
 @pytest.mark.timeout(120)
 def test_watchdog_shows_when_the_policy_node_dies(closed_loop, tmp_path):
     steps, timeout = 80, 0.05
