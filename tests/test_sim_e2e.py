@@ -15,7 +15,7 @@ import pytest
 from policies.policy_file import load_policy
 from qmlp_ros.bag.analysis import analyze
 from qmlp_ros.bag.reader import iter_messages, message_counts, read_run_metadata, read_summary
-from qmlp_ros.swap_client import swap
+from qmlp_ros.swap_client import SwapClient
 from qmlp_ros.testing import leased_domain, random_policy
 from sim_bridge import topics as T
 from sim_bridge.core import SimCore
@@ -130,8 +130,10 @@ def test_swap_during_run_changes_actions_at_the_recorded_step(closed_loop, tmp_p
     pa = random_policy(tmp_path / "a.safetensors", seed=1)
     pb = random_policy(tmp_path / "b.safetensors", seed=2)
     loop = closed_loop.start(pa, env=ENV, episodes=SWAP_EPISODES, max_episode_steps=SWAP_STEPS)
-    loop.wait_for_episodes(1)  # a whole episode on policy a, however slow the machine
-    ok, reason = swap(str(pb), timeout=20)  # what `qmlp swap` calls, without a process start-up
+    with SwapClient() as client:  # what `qmlp swap` uses, without a process start-up
+        assert client.connect(timeout=20) is None  # discovery (~1 s) before: the run is ~3 s on a fast machine
+        loop.wait_for_episodes(1)  # a whole episode on policy a, however slow the machine
+        ok, reason = client.set(str(pb), timeout=20)  # then one round trip, well before the run's end
     assert ok, reason
     run = loop.finish()
     rec = run.records  # the bag read once: the analysis below is of the same records
