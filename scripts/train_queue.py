@@ -62,6 +62,21 @@ def resumable(argv: list[str]) -> list[str] | None:
     return ["--resume", out or "runs", "--seeds", seeds] + [x for k, v in names.items() for x in (f"--{k}", v)]
 
 
+def lower_priority(nice: int) -> None:
+    """In the job's child, after its setsid: its nice value, and its session's autogroup's. With the kernel's
+    autogroup scheduling (sched_autogroup_enabled, on by default), each session is a group that gets its share
+    of the CPU as a whole whatever its processes' nice values, so nice-19 jobs in their own sessions still take
+    CPU from the processes beside them: on this 2-core machine a CPU-bound loop took 0.56 s alone, 0.77 s beside
+    two busy nice-19 sessions and 0.56 s again once their autogroups had nice 19 too (medians of 2). The group's
+    own nice (/proc/self/autogroup) is what yields. Where there is no autogroup, nice alone does."""
+    os.nice(nice)
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(nice))
+    except OSError:
+        pass
+
+
 def run(args: argparse.Namespace) -> int:
     state = Path(args.state)
     state.mkdir(parents=True, exist_ok=True)
@@ -93,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
                 log.write(f"\n== {time.strftime('%Y-%m-%d %H:%M:%S')} {shlex.join(cmd)}\n")
                 log.flush()
                 running[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                                                 preexec_fn=lambda: os.nice(args.nice))
+                                                 preexec_fn=lambda: lower_priority(args.nice))
             print(f"started {name} (pid {running[name].pid}): {shlex.join(cmd)}", flush=True)
             write_pids()
         time.sleep(5)
