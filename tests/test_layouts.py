@@ -5,6 +5,7 @@ error; envs with simulator-only terms are refused; the layout travels in the pol
 from __future__ import annotations
 
 import json
+import struct
 import subprocess
 import sys
 from types import SimpleNamespace
@@ -308,12 +309,19 @@ def test_card_round_trip_and_format_version(tmp_path):
         load_policy(q)
 
 
+def format_version(path) -> str:
+    """A policy file's format version, read from its safetensors header."""
+    raw = path.read_bytes()
+    (n,) = struct.unpack("<Q", raw[:8])
+    return json.loads(raw[8:8 + n])["__metadata__"]["format_version"]
+
+
 def test_old_files_get_the_layout_from_their_env_id(tmp_path):
-    shipped = shipped_policies()
-    assert shipped
-    for path in shipped:
+    old = [p for p in shipped_policies() if format_version(p) == "1"]  # written before layouts
+    assert old
+    for path in old:
         pol = load_policy(path)
-        assert pol.card.layout is None  # written before layouts, format version 1
+        assert pol.card.layout is None
         lay, where = policy_layout(pol.card)
         assert where == "env id" and lay == layout_for(pol.card.env_id)
         assert (lay.obs_dim, lay.act_dim) == (pol.card.obs_dim, pol.card.act_dim)
