@@ -34,14 +34,21 @@ from training.runs import find_runs, group_runs  # noqa: E402
 RESULTS = ROOT / "results" / "runs"
 PLOTS = ROOT / "results" / "plots"
 
-# The paper's Tables I and II (v3 envs, 1M steps, 5 seeds): (top Q-MLP, top MLP, steps Q, steps MLP)
+# The paper's Tables I and II (v3 envs, 1M steps, 5 seeds): (top Q-MLP, top MLP, steps Q, steps MLP,
+# top improvement, steps improvement); "--" where Table II gives no steps (the paper: no difference to see)
 PAPER = {
+    ("Ant", "td3"): (3847.40, 3317.29, "575k", "970k", "15.98%", "40.72%"),
+    ("Ant", "sac"): (4027.65, 3423.88, "845k", "990k", "17.63%", "14.64%"),
+    ("BipedalWalker", "td3"): (314.08, 308.48, "740k", "1M", "1.82%", "26.00%"),
+    ("BipedalWalker", "sac"): (315.05, 314.46, "895k", "970k", "0.19%", "7.73%"),
     ("HalfCheetah", "td3"): (10295.54, 9247.73, "630k", "995k", "11.33%", "36.68%"),
     ("HalfCheetah", "sac"): (11301.82, 10884.99, "815k", "975k", "3.83%", "16.41%"),
     ("Hopper", "td3"): (3437.87, 3384.06, "720k", "990k", "1.59%", "27.27%"),
     ("Hopper", "sac"): (3525.81, 3470.89, "515k", "795k", "1.58%", "35.22%"),
-    ("Ant", "td3"): (3847.40, 3317.29, "575k", "970k", "15.98%", "40.72%"),
+    ("Humanoid", "td3"): (5414.98, 5242.58, "865k", "975k", "3.29%", "11.28%"),
+    ("Humanoid", "sac"): (5494.45, 5508.70, "--", "--", "-0.26%", "~0%"),
     ("Walker2d", "td3"): (4159.95, 3485.84, "565k", "910k", "19.34%", "37.91%"),
+    ("Walker2d", "sac"): (4651.67, 4995.56, "--", "--", "-6.88%", "~0%"),
 }
 
 # The paper's Tables III and IV: TD3 only, Ant-v3, HalfCheetah-v3 and Humanoid-v3 at 1M steps,
@@ -237,7 +244,8 @@ def main() -> int:
         q, m = tops.get((c.env, c.algo, "qmlp")), tops.get((c.env, c.algo, "mlp"))
         paper = f"{p[0]:,.0f} / {p[1]:,.0f}, {p[4]}" if p else "-"
         lines.append(f"| {c.env} | {c.algo.upper()} | {c.n_seeds} / {c.base_n_seeds} | {c.top:,.0f} | "
-                     f"{c.base_top:,.0f} | {report.fmt_pct(c.improvement)} | {paper} | {verdict(q, m)} |")
+                     f"{c.base_top:,.0f} | {report.fmt_pct(c.improvement)} | {paper} | "
+                     f"{verdict(q, m, paper_says_q_better=p is None or p[0] > p[1])} |")
     lines += ["", "Top = the mean over seeds of each seed's best evaluation return, the paper's Table I statistic",
               "(its improvement likewise); the paper's figures beside them are its Table I. Checked on the",
               "authors' own published curves (their repository's data/TD3/Hopper-v3 and Walker2d-v3",
