@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -84,3 +85,22 @@ def test_the_queue_resumes_only_a_job_whose_own_run_exists(shared_out):
     other = ["--env", "Hopper-v5", "--algo", "sac", "--actor", "qmlp", "--seeds", "3-4", "--out", str(shared_out)]
     assert queue.resumable(other) is None  # another job's runs in the same --out are not this job's
     assert json.loads((shared_out / "Pendulum-v1-td3-qmlp-s0" / "config.json").read_text())["actor"] == "qmlp"
+
+
+@pytest.mark.skipif(not Path("/proc/self/autogroup").exists(), reason="no autogroup scheduling on this kernel")
+@pytest.mark.timeout(30)
+def test_queue_jobs_lower_their_own_nice_and_their_sessions_autogroup():
+    """A job in its own session is its own autogroup, which takes CPU as a whole whatever its nice value:
+    the queue lowers both (scripts/train_queue.py's lower_priority)."""
+    import subprocess
+    import sys
+
+    queue = load_queue()
+    p = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()"], stdin=subprocess.PIPE,
+                         start_new_session=True, preexec_fn=lambda: queue.lower_priority(19))
+    try:
+        assert os.getpriority(os.PRIO_PROCESS, p.pid) == 19
+        assert Path(f"/proc/{p.pid}/autogroup").read_text().split()[-2:] == ["nice", "19"]
+        assert Path("/proc/self/autogroup").read_text() != Path(f"/proc/{p.pid}/autogroup").read_text()
+    finally:
+        p.communicate(b"", timeout=10)
