@@ -8,8 +8,9 @@ from sim_bridge.envs import env_info
 from training.evaluate import evaluate
 
 # issue 8: deterministic 10-episode evaluation, seed 0
-MIN_RETURN = {"HalfCheetah-v5": 5000.0, "Hopper-v5": 1800.0, "Walker2d-v5": 800.0}
-"""issue 8's targets; Walker2d (no target there): a floor under the shipped 1,028 / 1,946"""
+MIN_RETURN = {"HalfCheetah-v5": 5000.0, "Hopper-v5": 1800.0, "Walker2d-v5": 800.0, "BipedalWalker-v3": 250.0}
+"""issue 8's targets; Walker2d (no target there): a floor under the shipped 1,028 / 1,946; BipedalWalker
+(issue 14): a floor under the shipped TD3 Q-MLP's 284.9 and MLP's 295.7 (10 episodes, seed 0; 300 is solved)"""
 ROBUST_SUFFIX = "-robust"
 """a policy trained under the loop's perturbations (issue 17): <Env>-<algo>-<actor>-robust"""
 
