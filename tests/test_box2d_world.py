@@ -34,7 +34,6 @@ def episode_after(env: gym.Env, history: int, actions: np.ndarray) -> tuple[dict
                 break
         env.reset()
     state = env.unwrapped.np_random.bit_generator.state
-    env.unwrapped.np_random.bit_generator.state = state
     return (state, *play(env, actions))
 
 

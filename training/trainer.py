@@ -424,12 +424,10 @@ class Trainer:
         """Rebuild seed r's training episode from its checkpoint: reset as it was reset, apply its actions;
         the stored observation to go on from. Checkpoints written before replay existed were taken at an
         episode end, their env_rng the state before the next reset: an episode with no actions yet."""
-        r.core.reset(seed=r.cfg.seed)  # make the env usable (its RNG exists), then put the RNG where it was
-        if st["env_rng"] is not None:
+        if st["env_rng"] is not None:  # past episode 0: make the env usable (its RNG exists), put the RNG back
+            r.core.reset(seed=r.cfg.seed)
             r.core.env.unwrapped.np_random.bit_generator.state = st["env_rng"]
-        obs = self._reset(r)
-        if st["env_rng"] is not None:
-            r.reset_rng = st["env_rng"]
+        obs = self._reset(r)  # records that RNG state as the episode's reset_rng, as training did
         actions = st["episode_actions"].numpy() if "episode_actions" in st else np.zeros((0, self.info.act_dim))
         for a in actions:
             res = r.core.step(a, checked=True)
