@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .envs import info_of, make_env
-from .noise import ActionNoise, ObservationNoise
+from .noise import ActionNoise, ObservationNoise, check_sigma
 from .perturb import (
     DYNAMICS_STREAM,
     LATENCY_STREAM,
@@ -55,6 +55,7 @@ from .perturb import (
     MujocoDynamics,
     StepRange,
     check_delay_range,
+    check_probability,
     draw_latency,
     draw_scales,
     episode_rng,
@@ -163,6 +164,21 @@ class SimCore:
             raise ValueError(f"dynamics perturbations need a MuJoCo env; {self.env_id} is not one: "
                              "leave mass_scale, friction_scale and gear_scale at [1.0, 1.0]")
         self.dynamics = ranges
+
+    def set_perturbations(self, *, action_noise: float, obs_noise: float, obs_latency_steps: int | StepRange,
+                          action_latency_steps: int | StepRange, dynamics: DynamicsRanges, drop_prob: float,
+                          perturb_seed: int | None = None) -> None:
+        """New perturbations (the constructor's keywords), taking effect at the next reset: its draws come
+        from these (training's perturbation ramp sets them before each episode). perturb_seed stays."""
+        self.action_noise.sigma = check_sigma(action_noise, "action noise")
+        self.obs_noise.sigma = check_sigma(obs_noise, "observation noise")
+        self.obs_latency_range = check_delay_range(obs_latency_steps, "obs_latency_steps")
+        self.action_latency_range = check_delay_range(action_latency_steps, "action_latency_steps")
+        # a range of one value is not drawn at reset: the lines take it here
+        self._obs_line.set_delay(self.obs_latency_range[0])
+        self._act_line.set_delay(self.action_latency_range[0])
+        self.drop.p = check_probability(drop_prob, "drop probability")
+        self.set_dynamics(dynamics)
 
     def check_safe_action(self, action) -> np.ndarray:
         """A safe action must have the right length, be finite and lie within the bounds."""

@@ -81,6 +81,8 @@ class TrainConfig:
     """asymmetric actor-critic: the critics also see what only the simulator knows (the current observation before latency and noise, the actions still in the latency line, this episode's latencies and dynamics scales: SimCore.privileged_state); the actor, and so the policy file, sees what it always sees. Makes the value function Markov under delay, the way robot-learning work trains for latency and randomized dynamics; training only, nothing changes at deployment"""
     perturbations: dict = field(default_factory=dict)
     """the training env's perturbations, sim_bridge.params.TRAIN_PERTURBATIONS names (the bridge's settings; latencies also [lo, hi], drawn per episode): experience is collected under them and every evaluation runs once nominal and once under them. `qmlp train` sets it from its perturbation flags"""
+    perturbation_ramp: int = 0
+    """a curriculum: the training env's perturbations grow from none to the full ones over the first this many steps (an episode starting at step t draws from them scaled by min(1, t / ramp): training.ramp); evaluations always use the full ones. 0 = the full perturbations from step 0"""
 
     def resolved(self) -> TrainConfig:
         """The config with algorithm-dependent defaults filled in."""
@@ -102,6 +104,12 @@ class TrainConfig:
         for name in ("start_steps",):
             if getattr(self, name) < 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+        if isinstance(self.perturbation_ramp, bool) or int(self.perturbation_ramp) != self.perturbation_ramp \
+                or self.perturbation_ramp < 0:
+            raise ValueError(f"--perturbation-ramp must be a whole number of steps >= 0, got {self.perturbation_ramp!r}")
+        if self.perturbation_ramp and not self.perturbations:
+            raise ValueError(f"--perturbation-ramp {self.perturbation_ramp} ramps the training perturbations, but none "
+                             "is given: add perturbation flags (e.g. --obs-latency-steps 0 2) or leave the ramp at 0")
         if not 0 < self.tau <= 1:
             raise ValueError(f"--tau must be in (0, 1], got {self.tau}")
         if not 0 <= self.gamma <= 1:
@@ -118,7 +126,7 @@ class TrainConfig:
         return self
 
     def to_json_dict(self) -> dict:
-        """The config as config.json holds it: obs_history, privileged_critic, perturbations and env_kwargs only
+        """The config as config.json holds it: obs_history, privileged_critic, perturbations, perturbation_ramp and env_kwargs only
         where they are set, so a run without them writes the config.json it wrote before they existed."""
         d = asdict(self)
         if self.obs_history == 1:
@@ -127,6 +135,8 @@ class TrainConfig:
             d.pop("privileged_critic")
         if not self.perturbations:
             d.pop("perturbations")
+        if not self.perturbation_ramp:
+            d.pop("perturbation_ramp")
         if not self.env_kwargs:  # likewise: a run without env options writes the config.json it wrote before
             d.pop("env_kwargs")
         return d

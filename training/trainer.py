@@ -20,7 +20,8 @@ Experience is collected in a sim_bridge SimCore with the run's perturbations (cf
 noise, latency, drops, dynamics, as the bridge applies them; latencies and dynamics drawn per
 episode at reset). Its env is seeded once, from the run's seed; each training episode's
 perturbation streams are seeded from (seed, episode index), `train_streams_seed`, so a resumed
-run draws what an uninterrupted one draws. With perturbations, each evaluation runs twice: nominal
+run draws what an uninterrupted one draws. With `perturbation_ramp` R, an episode starting at step
+t draws from the perturbations scaled by min(1, t / R) (training.ramp). With perturbations, each evaluation runs twice: nominal
 (progress.csv's eval_* columns, the paper's, which also choose best.safetensors) and under the
 training perturbations (perturbed_* columns, seeds s + 20_000 + i). With `obs_history` K > 1 the
 actor and the critics see policies.history's input (the last K observations, K - 1 actions sent).
@@ -75,6 +76,7 @@ from .checkpoint import load_checkpoint, save_checkpoint
 from .config import TrainConfig
 from .evaluate import EvalResult, evaluate
 from .progress import ProgressLog, record_evaluation
+from .ramp import ramp_fraction, ramped
 from .runs import run_dir_name
 
 EVAL_SEED_OFFSET = 10_000
@@ -202,7 +204,7 @@ class Trainer:
         self.progress_bar = (not self.batch and sys.stderr.isatty()) if progress_bar is None else progress_bar
         torch.set_num_threads(cfg.threads)
         self.runs: list[SeedRun] = []
-        perturb = core_settings(cfg.perturbations)
+        perturb = self.perturb = core_settings(cfg.perturbations)
         env_kwargs = dict(cfg.env_kwargs) or None
         for s, d in zip(self.seeds, dirs, strict=True):
             core = SimCore(cfg.env, seed=s, env_kwargs=env_kwargs, **perturb)  # ValueError: perturbations the env can't take
@@ -249,7 +251,7 @@ class Trainer:
             for k, r in enumerate(self.runs):
                 (r.run_dir / "config.json").write_text(json.dumps(r.cfg.to_json_dict(), indent=2))
                 r.progress = ProgressLog(r.run_dir / "progress.csv", perturbed=self.perturbed_core is not None)
-                obs[k] = self._reset(r)
+                obs[k] = self._reset(r, 0)
         from torch.utils.tensorboard import SummaryWriter
 
         for r in self.runs:
@@ -305,7 +307,7 @@ class Trainer:
                     r = self.runs[k]
                     r.episodes += 1
                     r.tb.add_scalar("train/episode_return", r.ep_ret, self.t)
-                    obs[k] = self._reset(r)
+                    obs[k] = self._reset(r, self.t)
                 # --- checkpoints (every seed at one step) ------------------------------
                 if self.t >= next_ckpt:
                     for k in range(K):
@@ -383,9 +385,12 @@ class Trainer:
                           env_kwargs=dict(self.cfg.env_kwargs))
         save_policy(r.run_dir / name, card, self.agent.actor_state_dict(k))
 
-    def _reset(self, r: SeedRun) -> np.ndarray:
-        """Start seed r's next training episode (index r.episodes); the stored observation to act on.
-        The first is seeded with the run's seed, the others go on from the env's RNG (kept, for checkpoints)."""
+    def _reset(self, r: SeedRun, start: int) -> np.ndarray:
+        """Start seed r's next training episode (index r.episodes) at step `start`; the stored observation to act
+        on. The first is seeded with the run's seed, the others go on from the env's RNG (kept, for checkpoints).
+        With a perturbation ramp, the episode's perturbations are the run's scaled for `start` (training.ramp)."""
+        if self.cfg.perturbation_ramp:
+            r.core.set_perturbations(**ramped(self.perturb, ramp_fraction(start, self.cfg.perturbation_ramp)))
         r.ep_actions.clear()
         r.ep_ret = 0.0
         streams = train_streams_seed(r.cfg.seed, r.episodes)
@@ -427,8 +432,8 @@ class Trainer:
         if st["env_rng"] is not None:  # past episode 0: make the env usable (its RNG exists), put the RNG back
             r.core.reset(seed=r.cfg.seed)
             r.core.env.unwrapped.np_random.bit_generator.state = st["env_rng"]
-        obs = self._reset(r)  # records that RNG state as the episode's reset_rng, as training did
         actions = st["episode_actions"].numpy() if "episode_actions" in st else np.zeros((0, self.info.act_dim))
+        obs = self._reset(r, self.t - len(actions))  # records that RNG state as the episode's reset_rng, as training did
         for a in actions:
             res = r.core.step(a, checked=True)
             r.ep_actions.append(np.array(a, np.float32))
