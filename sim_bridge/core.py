@@ -125,6 +125,8 @@ class SimCore:
         self.action_latency_range = check_delay_range(action_latency_steps, "action_latency_steps")
         self._obs_line = DelayLine(self.obs_latency_range[0])
         self._act_line = DelayLine(self.action_latency_range[0])
+        self.privileged_latency = self.action_latency_range[1]
+        """the action latency privileged_state() has room for (fixed at construction: its width must not change)"""
         self._lat_rng = episode_rng(perturb_seed, seed, LATENCY_STREAM)
         self.drop = Bernoulli(drop_prob)
         self.drop.reseed(perturb_seed, seed)
@@ -173,7 +175,11 @@ class SimCore:
         self.action_noise.sigma = check_sigma(action_noise, "action noise")
         self.obs_noise.sigma = check_sigma(obs_noise, "observation noise")
         self.obs_latency_range = check_delay_range(obs_latency_steps, "obs_latency_steps")
-        self.action_latency_range = check_delay_range(action_latency_steps, "action_latency_steps")
+        act_range = check_delay_range(action_latency_steps, "action_latency_steps")
+        if act_range[1] > self.privileged_latency:
+            raise ValueError(f"action_latency_steps up to {act_range[1]} exceeds the {self.privileged_latency} this "
+                             "SimCore was built for (its privileged state's width): build it with the largest range")
+        self.action_latency_range = act_range
         # a range of one value is not drawn at reset: the lines take it here
         self._obs_line.set_delay(self.obs_latency_range[0])
         self._act_line.set_delay(self.action_latency_range[0])
@@ -295,20 +301,21 @@ class SimCore:
 
     @property
     def privileged_dim(self) -> int:
-        """The length of `privileged_state()`: obs_dim + act_dim x the largest action latency + 5."""
-        return self.info.obs_dim + self.info.act_dim * self.action_latency_range[1] + len(self.PRIVILEGED_SCALARS)
+        """The length of `privileged_state()`: obs_dim + act_dim x the largest action latency of the range the
+        core was built with (privileged_latency) + 5."""
+        return self.info.obs_dim + self.info.act_dim * self.privileged_latency + len(self.PRIVILEGED_SCALARS)
 
     def privileged_state(self) -> np.ndarray:
         """What the policy cannot see and the simulator knows, after reset() or step():
 
             [the env's observation now (before latency and noise),
              the actions in the action-latency line, oldest first (the next ones MuJoCo applies),
-             padded with zeros to the largest action latency of the range,
+             padded with zeros to the largest action latency of the range built with,
              observation latency, action latency (steps), mass, friction, gear scales]
 
         With the policy's own input beside it, a critic sees a Markov state under delay and
         randomized dynamics (the delayed observations are in the policy's history)."""
-        A, n = self.info.act_dim, self.action_latency_range[1]
+        A, n = self.info.act_dim, self.privileged_latency
         out = np.zeros(self.privileged_dim)
         out[: self.info.obs_dim] = self._raw
         for i, (a, _tag) in enumerate(self._act_line.pending()[:n]):

@@ -41,6 +41,16 @@ def test_in_between_ranges_widen_in_whole_steps_and_shrink_toward_one():
     assert half["action_noise"] == pytest.approx(0.05) and half["drop_prob"] == pytest.approx(0.1)
 
 
+def test_a_core_keeps_its_privileged_width_and_refuses_a_wider_latency():
+    core = SimCore("Pendulum-v1", action_latency_steps=(0, 2))
+    width = core.privileged_dim
+    core.set_perturbations(**ramped(core_settings({"action_latency_steps": [0, 2]}), 0.0))
+    core.reset(seed=0)
+    assert core.privileged_dim == width == core.privileged_state().shape[0]
+    with pytest.raises(ValueError, match="action_latency_steps up to 3 exceeds the 2 this SimCore was built for"):
+        core.set_perturbations(**core_settings({"action_latency_steps": [0, 3]}))
+
+
 def test_a_ramp_needs_perturbations_and_a_whole_number():
     with pytest.raises(ValueError, match="--perturbation-ramp 100 ramps the training perturbations, but none"):
         TrainConfig(env="Pendulum-v1", perturbation_ramp=100).resolved().check()
@@ -76,7 +86,8 @@ def test_training_episodes_draw_from_the_ramped_ranges(tmp_path, monkeypatch):
 
 @pytest.mark.timeout(300)
 def test_a_run_stopped_inside_the_ramp_resumes_as_the_uninterrupted_run(tmp_path):
-    cfg = dataclasses.replace(HOPPER, perturbation_ramp=500)
+    # with a privileged critic: its state keeps its width while the action latency range widens
+    cfg = dataclasses.replace(HOPPER, perturbation_ramp=500, privileged_critic=True)
     train(cfg, tmp_path / "whole", **QUIET)
     train(dataclasses.replace(cfg, steps=350), tmp_path / "split", **QUIET)  # stops mid-episode, inside the ramp
     train(cfg, tmp_path / "split", **QUIET)  # the replay must reset with the episode's start step's ramp
