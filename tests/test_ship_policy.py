@@ -1,5 +1,5 @@
 """scripts/ship_policy.py writes a robust run's .command with the flags that made it: parsed back by
-`qmlp train`'s parser they give the run's observation history, privileged critic and perturbations."""
+`qmlp train`'s parser they give the run's observation history, privileged critic, perturbations and ramp."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ from qmlp_ros.cli.train_cmd import perturbations_of
 
 ROBUST = {"env": "HalfCheetah-v5", "algo": "td3", "actor": "qmlp", "steps": 300000, "seed": 0, "obs_history": 5,
           "privileged_critic": True, "perturbations": {"obs_latency_steps": [0, 2], "action_latency_steps": [0, 1],
-                                                       "mass_scale": [0.8, 1.2], "friction_scale": [0.8, 1.2]}}
+                                                       "mass_scale": [0.8, 1.2], "friction_scale": [0.8, 1.2]},
+          "perturbation_ramp": 100000}
 
 
 def ship_policy():
@@ -25,7 +26,7 @@ def ship_policy():
 def test_a_robust_runs_flags_parse_back_to_its_settings():
     flags = ship_policy().perturbation_flags(ROBUST)
     args = build_parser().parse_args(["train", "--env", "HalfCheetah-v5", "--out", "x", *shlex.split(flags)])
-    assert args.obs_history == 5 and args.privileged_critic is True
+    assert args.obs_history == 5 and args.privileged_critic is True and args.perturbation_ramp == 100000
     assert perturbations_of(args) == ROBUST["perturbations"]
 
 
