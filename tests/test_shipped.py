@@ -33,8 +33,10 @@ def test_shipped_policy_return(path):
     pol = load_policy(path)
     if pol.card.env_id not in MIN_RETURN:
         pytest.skip(f"no return target for {pol.card.env_id}")
+    # a robust policy has its own floor (below): issue 8's targets are for the nominal ones
+    floor = ROBUST_FLOORS[path.stem][0] if path.stem in ROBUST_FLOORS else MIN_RETURN[pol.card.env_id]
     res = evaluate(pol.policy(), pol.card.env_id, episodes=10, seed=0)  # with its observation history, if any
-    assert res.mean >= MIN_RETURN[pol.card.env_id], f"{path.stem}: {res.mean:.1f}"
+    assert res.mean >= floor, f"{path.stem}: {res.mean:.1f}"
 
 
 def test_default_policy_for_sim():
@@ -65,8 +67,8 @@ UNSEEN_SEED = 50_000
 10_000 + i and 20_000 + i"""
 ROBUST_FLOORS = {
     # name: (floor on the nominal return, floor on return at 1 step of observation latency / nominal)
-    "HalfCheetah-v5-td3-qmlp-robust": (5000.0, 0.80),  # issue 17's targets
-    "HalfCheetah-v5-td3-mlp-robust": (4000.0, 0.60),  # no target: a floor under the measured figures
+    "HalfCheetah-v5-td3-qmlp-robust": (5000.0, 0.80),  # issue 17's targets (measured: 5,653, 96 %)
+    "HalfCheetah-v5-td3-mlp-robust": (4500.0, 0.80),  # no target: a floor under the measured 4,930, 106 %
 }
 
 

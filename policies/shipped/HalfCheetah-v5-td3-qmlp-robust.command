@@ -1,0 +1,1 @@
+./qmlp train --env HalfCheetah-v5 --algo td3 --actor qmlp --steps 300000 --obs-history 2 --privileged-critic --obs-latency-steps 0 2 --action-latency-steps 0 1 --mass-scale 0.8 1.2 --friction-scale 0.8 1.2 --perturbation-ramp 100000 --seeds 2-3 --preset paper --out runs/robust-h2-ramp   # seed 3
