@@ -29,6 +29,9 @@ def test_policy_info_shows_the_training_perturbations_and_history(tmp_path, caps
     for phrase in ("obs_latency_steps 0-2", "action_latency_steps 0-1", "mass_scale 0.8-1.2", "friction_scale 0.8-1.2"):
         assert phrase in line
     assert "obs history: 3: the last 3 observations and 2 actions (63 inputs)" in out
+    two = random_policy(tmp_path / "h2.safetensors", "HalfCheetah-v5", "qmlp", obs_history=2, train_perturbations=ROBUST)
+    assert main(["policy", "info", str(two)]) == 0
+    assert "obs history: 2: the last 2 observations and 1 action (40 inputs)" in capsys.readouterr().out
     assert main(["policy", "info", str(pol), "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert d["train_perturbations"] == ROBUST and d["obs_history"] == 3 and d["spec"]["obs_history"] == 3

@@ -56,7 +56,8 @@ def run_info(args: argparse.Namespace) -> int:
          + ("" if len(set(c.action_low)) == 1 and len(set(c.action_high)) == 1 else " (per-dim, see --json)")),
         ("training", f"{c.train_steps:,} steps, seed {c.seed}"),
         ("trained under", _perturbations(c.train_perturbations)),
-        ("obs history", f"{c.obs_history}: the last {c.obs_history} observations and {c.obs_history - 1} actions "
+        ("obs history", f"{c.obs_history}: the last {c.obs_history} observations and {c.obs_history - 1} "
+                        f"action{'s' if c.obs_history > 2 else ''} "
                         f"({s.input_dim} inputs)" if c.obs_history > 1 else "1 (the observation alone)"),
         ("eval return", "-" if c.eval_return is None else f"{c.eval_return:.1f}"),
         ("versions", ", ".join(f"{k} {v}" for k, v in sorted(c.versions.items()))),
