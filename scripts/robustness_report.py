@@ -176,8 +176,10 @@ def write(data: dict, out: Path, plots: Path, command: str) -> str:
                                      key=lambda kl: (KINDS.index(kl[0]) if kl[0] in KINDS else 99, kl[1]))
     L = ["# Robustness through the ROS loop: nominal and robust training", "",
          f"<!-- written by scripts/robustness_report.py ({command}); do not edit by hand -->", "",
-         f"{ENV} TD3, the shipped policies (and robust candidates not shipped, from "
-         f"`{CANDIDATES.relative_to(ROOT)}/`) in the closed loop (`qmlp robustness --via-ros`: bridge + policy node + "
+         f"{ENV} TD3, the shipped policies"
+         + (f" (and robust candidates not shipped, from `{CANDIDATES.relative_to(ROOT)}/`)"
+            if any(not m.get("shipped", True) for m in data["policies"].values()) else "")
+         + " in the closed loop (`qmlp robustness --via-ros`: bridge + policy node + "
          f"recorder, lockstep, one bag per cell, returns from the bags' recorded rewards), {data['episodes']} "
          f"episodes per cell, episode i seeded {data['seed']} + i (seeds no training used)"
          + (f", episodes cut at {data['max_episode_steps']} steps" if data.get("max_episode_steps") else "") + ".",
@@ -258,7 +260,9 @@ def write(data: dict, out: Path, plots: Path, command: str) -> str:
         more = "the Q-MLP" if q > m else "the MLP"
         word = (f"**{more} gains more from robust training under delay** ({pct(q)} against {pct(m)} on the "
                 "latency cells)")
-    L += [f"| **verdict** | {word} | | |", ""]
+    L += [f"| **verdict** | {word} | | |", "",
+          "Each row is one policy, one training seed: a verdict on one pair, which another seed's pair can "
+          "turn (README, *Training for the real loop*, has the seed spread of the robust recipe).", ""]
     # --- how -------------------------------------------------------------------------------------------
     L += ["## How these were made", "", "Training (each policy's `.command` beside it in policies/shipped/):", "",
           "```"] + [f"{meta.get('command') or n + ': no .command'}" for n, meta in data["policies"].items()] + \
