@@ -95,3 +95,11 @@ def test_a_run_stopped_inside_the_ramp_resumes_as_the_uninterrupted_run(tmp_path
     assert table(tmp_path / "split") == table(tmp_path / "whole")
     train(dataclasses.replace(cfg, perturbation_ramp=0), tmp_path / "full", **QUIET)
     assert table(tmp_path / "full") != table(tmp_path / "whole")  # the ramp changes what training experiences
+
+
+def test_qmlp_train_refuses_a_ramp_without_perturbations_before_training(tmp_path, capsys):
+    from qmlp_ros.cli.main import main
+
+    assert main(["train", "--env", "Pendulum-v1", "--perturbation-ramp", "100", "--out", str(tmp_path / "r")]) == 2
+    assert "--perturbation-ramp 100 ramps the training perturbations, but none is given" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()  # nothing written
