@@ -30,9 +30,8 @@ PRESET_FLAGS = ("env", "algo", "actor", "steps", "seed")
 
 
 def perturbation_flags(cfg: dict) -> str:
-    """The `qmlp train` flags of a config's obs_history, privileged critic, perturbations and perturbation ramp ('' for a
-    nominal run),
-    each written as `qmlp sweep` writes a setting (qmlp_ros.cli.sweep_cmd.setting_flags)."""
+    """The `qmlp train` flags of a config's obs_history, privileged critic, perturbations and perturbation ramp
+    ('' for a nominal run), each written as `qmlp sweep` writes a setting (qmlp_ros.cli.sweep_cmd.setting_flags)."""
     from qmlp_ros.cli.sweep_cmd import setting_flags
 
     given = {"obs_history": cfg.get("obs_history", 1) != 1, "privileged_critic": bool(cfg.get("privileged_critic")),

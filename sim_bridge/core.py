@@ -171,7 +171,8 @@ class SimCore:
                           action_latency_steps: int | StepRange, dynamics: DynamicsRanges, drop_prob: float,
                           perturb_seed: int | None = None) -> None:
         """New perturbations (the constructor's keywords), taking effect at the next reset: its draws come
-        from these (training's perturbation ramp sets them before each episode). perturb_seed stays."""
+        from these (training's perturbation ramp sets them before each episode). `perturb_seed` is taken so that
+        sim_bridge.params.core_settings' dict can be passed whole, and ignored: the streams keep their seed."""
         self.action_noise.sigma = check_sigma(action_noise, "action noise")
         self.obs_noise.sigma = check_sigma(obs_noise, "observation noise")
         self.obs_latency_range = check_delay_range(obs_latency_steps, "obs_latency_steps")

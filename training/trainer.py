@@ -21,8 +21,8 @@ noise, latency, drops, dynamics, as the bridge applies them; latencies and dynam
 episode at reset). Its env is seeded once, from the run's seed; each training episode's
 perturbation streams are seeded from (seed, episode index), `train_streams_seed`, so a resumed
 run draws what an uninterrupted one draws. With `perturbation_ramp` R, an episode starting at step
-t draws from the perturbations scaled by min(1, t / R) (training.ramp). With perturbations, each evaluation runs twice: nominal
-(progress.csv's eval_* columns, the paper's, which also choose best.safetensors) and under the
+t draws from the perturbations scaled by min(1, t / R) (training.ramp). With perturbations, each
+evaluation runs twice: nominal (progress.csv's eval_* columns, the paper's, which also choose best.safetensors) and under the
 training perturbations (perturbed_* columns, seeds s + 20_000 + i). With `obs_history` K > 1 the
 actor and the critics see policies.history's input (the last K observations, K - 1 actions sent).
 With `privileged_critic` the critics also see SimCore.privileged_state() (the observation before
