@@ -22,8 +22,8 @@ episode at reset). Its env is seeded once, from the run's seed; each training ep
 perturbation streams are seeded from (seed, episode index), `train_streams_seed`, so a resumed
 run draws what an uninterrupted one draws. With `perturbation_ramp` R, an episode starting at step
 t draws from the perturbations scaled by min(1, t / R) (training.ramp). With perturbations, each
-evaluation runs twice: nominal (progress.csv's eval_* columns, the paper's, which also choose best.safetensors) and under the
-training perturbations (perturbed_* columns, seeds s + 20_000 + i). With `obs_history` K > 1 the
+evaluation runs twice: nominal (progress.csv's eval_* columns, the paper's, which also choose
+best.safetensors) and under the training perturbations (perturbed_* columns, seeds s + 20_000 + i). With `obs_history` K > 1 the
 actor and the critics see policies.history's input (the last K observations, K - 1 actions sent).
 With `privileged_critic` the critics also see SimCore.privileged_state() (the observation before
 latency and noise, the actions in the latency line, the episode's latencies and dynamics scales):
