@@ -94,7 +94,8 @@ def test_recorder_killed_all_but_the_last_second_recoverable(closed_loop, tmp_pa
 @pytest.mark.timeout(90)
 def test_bridge_killed_policy_node_and_recorder_stay_up_and_the_bag_is_finished(closed_loop, tmp_path):
     """The bridge SIGKILLed after 150 steps (a reset among them): the policy node and the recorder stay up, and
-    stopped, the recorder finishes the bag, every observation and action the policy node had in it."""
+    stopped, the recorder finishes the bag, every action the policy node sent in it and every observation it got
+    (to within the one the kill cut off)."""
     loop = closed_loop.start(small_policy(tmp_path / "p.safetensors"), ENV, episodes=0, max_episode_steps=100,
                              check=False)
     wait_for(lambda: bridge_steps(loop) >= 150, 60, what="150 steps")
@@ -113,8 +114,11 @@ def test_bridge_killed_policy_node_and_recorder_stay_up_and_the_bag_is_finished(
     assert (run.bag / "metadata.yaml").is_file()
     counts = summary.counts()
     policy = printed_counts(run.result.logs["policy_node"])
-    # the policy node answered every observation it got, the recorder kept every one of both
-    assert counts[T.ACTION] == policy["actions"] == policy["observations"] == counts[T.OBSERVATION]
+    # the policy node answered every observation it got, and the recorder kept every action it sent
+    assert counts[T.ACTION] == policy["actions"] == policy["observations"]
+    # and every observation but, at most, the bridge's last: the SIGKILL can land between that write's
+    # deliveries to its two readers, and a dead writer repairs nothing (seen: policy node 1419, bag 1420)
+    assert abs(counts[T.OBSERVATION] - policy["observations"]) <= 1, (counts[T.OBSERVATION], policy)
     assert counts[T.STEP] >= 150
 
 
